@@ -1,0 +1,1 @@
+"""Diameter at breast height (DBH) estimation: ground model, slices, circle and cylinder fits, voting, segmentation."""

@@ -1,0 +1,31 @@
+"""Progress reporting without printing from library code.
+
+Library functions take an optional ``on_progress(done, total)`` callback; the
+CLI passes one made by ``progress_bar`` (tqdm on stderr).
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+ProgressCallback = Callable[[int, int], None]
+
+
+@contextmanager
+def progress_bar(desc: str, unit: str = "it", enabled: bool = True) -> Iterator[ProgressCallback]:
+    """Yield an ``on_progress(done, total)`` callback that drives a tqdm bar on stderr."""
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, leave=True)
+
+    def update(done: int, total: int) -> None:
+        if total and bar.total != total:
+            bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        yield update
+    finally:
+        bar.close()
