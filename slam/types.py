@@ -77,3 +77,26 @@ class OdomSample:
     angular_velocity: np.ndarray
     frame_id: str = "odom"
     child_frame_id: str = "base_link"
+
+
+@dataclass(frozen=True, slots=True)
+class TreeRecord:
+    """One tree as the pipeline currently knows it: what the service publishes and trees.csv lists.
+
+    ``x, y`` metres in the map frame at breast height, ``z_ground`` metres
+    (terrain under the stem), ``dbh_m`` and ``dbh_sigma_m`` metres, ``status``
+    one of ``ok, too_few_points, fit_failed, outside_map, tentative``;
+    ``n_observations`` how many scans/keyframes saw it; ``updated_at`` the
+    stamp (s) of the scan that last changed it. ``tree_id`` is stable for the
+    life of a map (across service restarts too).
+    """
+
+    tree_id: int
+    x: float
+    y: float
+    z_ground: float
+    dbh_m: float
+    dbh_sigma_m: float
+    status: str
+    n_observations: int = 0
+    updated_at: float = 0.0
