@@ -1,7 +1,46 @@
 """Config section ``slam``: front end (deskew, ICP, local map) and GTSAM back end."""
 
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
 from treeslam.config_base import StrictModel
 
 
 class SlamConfig(StrictModel):
-    """Mapping parameters."""
+    """Mapping parameters: the front end's registration, local map and fallbacks."""
+
+    mode: Literal["icp", "graph"] = "icp"
+    """``icp``: the paper's scan-to-map ICP mapper (Algorithm 1); ``graph``: the GTSAM factor graph back end."""
+    deskew: bool = True
+    """Move every point of a sweep to the scan's stamp using the motion prior (False reproduces the paper)."""
+    min_range: float = Field(1.0, gt=0, le=10)
+    """Points closer to the lidar than this are dropped (the vehicle and mast), metres."""
+    max_range: float = Field(60.0, gt=1, le=300)
+    """Points farther than this are dropped, metres."""
+    registration_voxel: float = Field(0.4, gt=0.01, le=5)
+    """Voxel size the scan is thinned to before registration, metres (0.3-0.5 keeps 20 Hz on 2 cores)."""
+    map_voxel: float = Field(0.02, gt=0.001, le=1)
+    """Voxel of the output map: one point per 2 cm voxel is the paper's one point per 8 cm^3, metres."""
+    local_map_voxel: float = Field(0.2, gt=0.01, le=5)
+    """Voxel of the local map registered against, metres."""
+    local_map_radius: float = Field(50.0, gt=1, le=500)
+    """Local-map points farther than this from the vehicle are dropped, metres (bounds memory by area)."""
+    max_correspondence_distance: float = Field(1.0, gt=0, le=10)
+    """ICP correspondences farther apart than this are rejected, metres."""
+    max_iterations: int = Field(30, ge=1, le=200)
+    """Maximum ICP (GICP) iterations per scan."""
+    min_inlier_fraction: float = Field(0.3, ge=0, le=1)
+    """Registration with fewer inliers (fraction of the downsampled scan) falls back to odometry."""
+    min_points: int = Field(200, ge=10)
+    """Scans with fewer valid points than this (after range filtering) are skipped."""
+    max_jump_translation: float = Field(0.5, gt=0)
+    """Largest allowed disagreement between ICP and the odometry prediction per scan, metres."""
+    max_jump_rotation_deg: float = Field(5.0, gt=0, le=180)
+    """Largest allowed rotational disagreement between ICP and the odometry prediction, degrees."""
+    max_condition_number: float = Field(1e5, gt=1)
+    """Registration whose Hessian is worse conditioned than this (degenerate geometry) falls back to odometry."""
+    map_update_every: int = Field(1, ge=1)
+    """Insert every n-th registered scan into the output map (the local map gets every scan)."""

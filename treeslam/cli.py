@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
 import typer
 
@@ -41,6 +42,24 @@ def _root(
         stream=sys.stderr,
     )
 
+
+@app.command("config")
+def config_command(
+    config: Path = typer.Option(None, "--config", "-c", help="YAML config to validate; the defaults when omitted."),
+) -> None:
+    """Validate a config and print the effective config (every key, defaults filled in) as YAML."""
+    import yaml
+
+    from treeslam.config import load_config
+
+    effective = load_config(config)
+    typer.echo(DEFAULT_CONFIG_HEADER + yaml.safe_dump(effective.model_dump(mode="json"), sort_keys=False), nl=False)
+
+
+DEFAULT_CONFIG_HEADER = (
+    "# treeslam effective config. `treeslam config` prints it; configs/default.yaml is its output\n"
+    "# with no --config. Units: metres, seconds, radians unless a key says _deg or _cm.\n"
+)
 
 # --- subcommands, one line per command, kept by the package that owns them ---
 

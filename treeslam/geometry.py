@@ -63,9 +63,10 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) 
     from scipy.spatial.transform import Slerp
 
     stamps = np.asarray(stamps, float)
-    query = np.clip(np.asarray(query, float), stamps[0], stamps[-1])
+    poses = np.asarray(poses, float)
+    query = np.clip(np.atleast_1d(np.asarray(query, float)), stamps[0], stamps[-1])
     rot = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))(query).as_matrix()
-    trans = np.stack([np.interp(query, stamps, poses[:, :3, i]) for i in range(3)], axis=-1)
+    trans = np.stack([np.interp(query, stamps, poses[:, i, 3]) for i in range(3)], axis=-1)
     out = np.zeros((len(query), 4, 4))
     out[:, :3, :3] = rot
     out[:, :3, 3] = trans
