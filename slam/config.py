@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from slam.graph.config import GraphConfig
 from treeslam.config_base import StrictModel
 
 
@@ -24,10 +25,8 @@ class SlamConfig(StrictModel):
     """Voxel size the scan is thinned to before registration, metres (0.3-0.5 keeps 20 Hz on 2 cores)."""
     map_voxel: float = Field(0.02, gt=0.001, le=1)
     """Voxel of the output map: one point per 2 cm voxel is the paper's one point per 8 cm^3, metres."""
-    local_map_voxel: float = Field(0.2, gt=0.01, le=5)
-    """Voxel of the local map registered against, metres."""
-    local_map_radius: float = Field(50.0, gt=1, le=500)
-    """Local-map points farther than this from the vehicle are dropped, metres (bounds memory by area)."""
+    local_map_voxel: float = Field(0.5, gt=0.05, le=5)
+    """Gaussian voxel size of the local map that scans are registered against (VGICP), metres."""
     max_correspondence_distance: float = Field(1.0, gt=0, le=10)
     """ICP correspondences farther apart than this are rejected, metres."""
     max_iterations: int = Field(30, ge=1, le=200)
@@ -44,3 +43,9 @@ class SlamConfig(StrictModel):
     """Registration whose Hessian is worse conditioned than this (degenerate geometry) falls back to odometry."""
     map_update_every: int = Field(1, ge=1)
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
+    map_max_range: float = Field(30.0, gt=1, le=300)
+    """Only points within this range of the lidar go into the output map (DBH needs near stems), metres."""
+    local_map_lru_scans: int = Field(100, ge=5)
+    """Local-map voxels not seen for this many scans are dropped: memory follows the sensor footprint."""
+    graph: GraphConfig = GraphConfig()
+    """The GTSAM back end (``mode: graph``), see ``slam/graph/config.py``."""

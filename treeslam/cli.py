@@ -62,6 +62,16 @@ DEFAULT_CONFIG_HEADER = (
 )
 
 # --- subcommands, one line per command, kept by the package that owns them ---
+from sim import cli as sim_cli  # noqa: E402
+
+app.command("simulate")(sim_cli.simulate)
+from service import cli as service_cli  # noqa: E402
+from slam import cli as slam_cli  # noqa: E402
+
+app.command("map")(slam_cli.map_command)
+app.command("serve")(service_cli.serve)
+app.command("replay")(service_cli.replay)
+app.command("trees")(service_cli.trees)
 
 
 def main(argv: list[str] | None = None) -> int:

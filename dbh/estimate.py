@@ -1,0 +1,334 @@
+"""Per-tree DBH: select each tree's slice around breast height, fit its sub-slice cylinders, vote.
+
+The core is two steps so that the hyperparameter grid can reuse the first:
+
+* ``select_slices`` cuts, for every tree region (a box), the points between
+  breast height - h/2 and + h/2, where breast height is 1.3 m above the DTM at
+  the region's centre (the paper's point selection);
+* ``fit_slices`` splits each slice into ``n_cyls`` vertical sub-slices, fits
+  them all in one batch (``dbh.fit.fit_cylinder_batch``) and votes.
+
+``estimate_trees`` does both. One bad tree gets a status and a reason; it
+never stops the run. Units: metres.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbh.config import DbhConfig
+from dbh.fit import CylinderBatch, estimate_normals, fit_cylinder_batch, pad_groups
+from dbh.ground import GroundModel
+from treeslam.progress import ProgressCallback
+
+log = logging.getLogger(__name__)
+
+STATUSES = ("ok", "too_few_points", "fit_failed", "outside_map")
+
+MEDIAN_EFFICIENCY = np.sqrt(np.pi / 2.0)
+"""Standard error of a median of normal samples over that of their mean (1.2533)."""
+
+
+@dataclass(frozen=True)
+class TreeBox:
+    """An axis-aligned box around one trunk (the paper's manual segmentation), metres."""
+
+    tree_id: int
+    xmin: float
+    ymin: float
+    zmin: float
+    xmax: float
+    ymax: float
+    zmax: float
+
+    @property
+    def center_xy(self) -> tuple[float, float]:
+        return (0.5 * (self.xmin + self.xmax), 0.5 * (self.ymin + self.ymax))
+
+
+@dataclass(frozen=True)
+class TreeDbh:
+    """One tree's DBH estimate.
+
+    ``x, y`` the stem centre at breast height (the box centre when no fit);
+    ``z_ground`` the DTM height there; ``dbh_m`` and ``dbh_sigma_m`` metres
+    (NaN unless ``status == "ok"``); ``n_points`` the slice's point count;
+    ``reason`` why a status is not ok; ``cylinder_diameters_m`` the voting
+    sub-slices' diameters (NaN for a failed sub-slice); ``axis`` the median
+    unit stem axis; ``rms_m`` the median RMS residual of the cylinders.
+    """
+
+    tree_id: int
+    x: float
+    y: float
+    z_ground: float
+    dbh_m: float
+    dbh_sigma_m: float
+    n_points: int
+    status: str
+    reason: str = ""
+    cylinder_diameters_m: tuple[float, ...] = ()
+    axis: tuple[float, float, float] = (float("nan"),) * 3
+    rms_m: float = float("nan")
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TreeSlices:
+    """The slice points of T trees around breast height.
+
+    ``points (K, 3)`` and ``tree_index (K,)`` (into the per-tree arrays);
+    ``breast_z (T,)`` the breast-height z; ``thickness_m`` the selected slice
+    thickness (fits may use a thinner one); ``status``/``reason`` (T,) a
+    status already decided at selection (``outside_map``), else "".
+    """
+
+    tree_ids: np.ndarray
+    center_xy: np.ndarray
+    z_ground: np.ndarray
+    breast_z: np.ndarray
+    points: np.ndarray
+    tree_index: np.ndarray
+    thickness_m: float
+    status: list[str]
+    reason: list[str]
+
+    def __len__(self) -> int:
+        return len(self.tree_ids)
+
+    def normals(self, q: int) -> np.ndarray:
+        """PCA normals (K, 3) of the slice points, neighbours taken within each tree only."""
+        if len(self.points) < 3:
+            return np.full(self.points.shape, np.nan)
+        # shift every tree far apart along x so one KD-tree never mixes two trees
+        separated = self.points + np.column_stack([self.tree_index * 1.0e4, np.zeros((len(self.points), 2))])
+        return estimate_normals(separated, q)
+
+
+def select_slices(
+    points: np.ndarray,
+    boxes: list[TreeBox],
+    ground: GroundModel,
+    config: DbhConfig,
+    thickness_m: float | None = None,
+) -> TreeSlices:
+    """Points of each box between breast height - h/2 and + h/2 (h = ``thickness_m`` or the config's)."""
+    thickness = config.slice_thickness_m if thickness_m is None else thickness_m
+    points = np.asarray(points, float)
+    T = len(boxes)
+    tree_ids = np.array([b.tree_id for b in boxes], np.int64)
+    centers = np.array([b.center_xy for b in boxes], float).reshape(T, 2)
+    z_ground = ground.height_at(centers) if T else np.zeros(0)
+    breast_z = z_ground + config.breast_height_m
+    status = [""] * T
+    reason = [""] * T
+    covered = ground.covers(centers) if T else np.zeros(0, bool)
+    order = np.argsort(points[:, 0], kind="stable")
+    xs = points[order, 0]
+    chunks_points, chunks_index = [], []
+    for t, box in enumerate(boxes):
+        if not covered[t]:
+            status[t] = "outside_map"
+            reason[t] = "the box centre is not over the map's ground"
+            continue
+        lo = int(np.searchsorted(xs, box.xmin, side="left"))
+        hi = int(np.searchsorted(xs, box.xmax, side="right"))
+        if hi <= lo:
+            continue
+        candidate = points[order[lo:hi]]
+        z_lo = max(breast_z[t] - thickness / 2.0, box.zmin)
+        z_hi = min(breast_z[t] + thickness / 2.0, box.zmax)
+        keep = (
+            (candidate[:, 1] >= box.ymin)
+            & (candidate[:, 1] <= box.ymax)
+            & (candidate[:, 2] >= z_lo)
+            & (candidate[:, 2] <= z_hi)
+        )
+        if keep.any():
+            chunks_points.append(candidate[keep])
+            chunks_index.append(np.full(int(keep.sum()), t, np.int64))
+    sel_points = np.concatenate(chunks_points) if chunks_points else np.zeros((0, 3))
+    sel_index = np.concatenate(chunks_index) if chunks_index else np.zeros(0, np.int64)
+    return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason)
+
+
+def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str) -> tuple[np.ndarray, np.ndarray]:
+    """DBH (T,) and its standard error (T,) from sub-slice diameters (T, C).
+
+    The standard error combines the spread of the sub-slice diameters (their
+    standard deviation over sqrt(k), times 1.2533 for a median) with the fits'
+    own standard errors (root mean square over sqrt(k), same factor): the
+    first sees taper, bark and occlusion differences between sub-slices, the
+    second the noise inside each fit, and the only one available when k = 1.
+    """
+    d = np.where(ok, diameters, np.nan)
+    s = np.where(ok, sigmas, np.nan)
+    k = ok.sum(axis=1)
+    import warnings
+
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        dbh = np.nanmedian(d, axis=1) if voting == "V_median" else np.nanmean(d, axis=1)
+        factor = MEDIAN_EFFICIENCY if voting == "V_median" else 1.0
+        spread = np.where(k >= 2, np.nanstd(d, axis=1, ddof=1), 0.0)
+        spread = np.nan_to_num(spread)
+        formal = np.sqrt(np.nanmean(s * s, axis=1))
+        sigma = factor * np.sqrt((spread**2 + formal**2) / np.maximum(k, 1))
+    return np.where(k > 0, dbh, np.nan), np.where(k > 0, sigma, np.nan)
+
+
+def fit_slices(
+    slices: TreeSlices,
+    config: DbhConfig,
+    normals: np.ndarray | None = None,
+    on_progress: ProgressCallback | None = None,
+    element_budget: int = 600_000,
+) -> list[TreeDbh]:
+    """DBH of every tree in ``slices`` with the method and hyperparameters of ``config``.
+
+    ``config.slice_thickness_m`` may be thinner than the selection's. Pass
+    ``normals (K, 3)`` (from ``slices.normals(q)``) to reuse them across calls;
+    they are computed when A_LLS or C_NLSN needs them.
+    """
+    T = len(slices)
+    h = config.slice_thickness_m
+    if h > slices.thickness_m + 1e-9:
+        raise ValueError(f"slices were selected {slices.thickness_m} m thick, cannot fit {h} m")
+    needs_normals = config.axis == "A_LLS" or config.cylinder == "C_NLSN"
+    if needs_normals and normals is None:
+        normals = slices.normals(config.q)
+    dz = slices.points[:, 2] - slices.breast_z[slices.tree_index] if len(slices.points) else np.zeros(0)
+    inside = np.abs(dz) <= h / 2.0
+    pts, tidx, dz = slices.points[inside], slices.tree_index[inside], dz[inside]
+    nrm = normals[inside] if needs_normals else None
+    n_points = np.bincount(tidx, minlength=T)
+    C = config.n_cyls
+    sub = np.clip(np.floor((dz + h / 2.0) / h * C).astype(np.int64), 0, C - 1)
+    group = tidx * C + sub
+    G = T * C
+    group_counts = np.bincount(group, minlength=G)
+
+    diameters = np.full(G, np.nan)
+    sigmas = np.full(G, np.nan)
+    rms = np.full(G, np.nan)
+    axes = np.full((G, 3), np.nan)
+    centers = np.full((G, 3), np.nan)
+    ok = np.zeros(G, bool)
+    failed_chunk = np.zeros(G, bool)
+    rng = np.random.default_rng(config.seed)
+
+    fit_groups = np.nonzero(group_counts >= config.min_points_per_cylinder)[0]
+    # batch sub-slices of similar size together so padding wastes little
+    fit_groups = fit_groups[np.argsort(np.minimum(group_counts[fit_groups], config.max_points_per_cylinder), kind="stable")]
+    order = np.argsort(group, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(group_counts)[:-1]])
+    done = 0
+    pos = 0
+    while pos < len(fit_groups):
+        width = min(int(group_counts[fit_groups[pos]]), config.max_points_per_cylinder)
+        # grow the chunk while the padded size stays within the budget
+        end = pos + 1
+        while end < len(fit_groups):
+            w = min(int(group_counts[fit_groups[end]]), config.max_points_per_cylinder)
+            if (end + 1 - pos) * max(w, width) > element_budget:
+                break
+            width = max(width, w)
+            end += 1
+        chunk = fit_groups[pos:end]
+        rows = np.concatenate([order[starts[g] : starts[g] + group_counts[g]] for g in chunk])
+        local_group = np.repeat(np.arange(len(chunk)), group_counts[chunk])
+        P, mask, index = pad_groups(pts[rows], local_group, len(chunk), config.max_points_per_cylinder, rng)
+        N = None
+        if nrm is not None:
+            N = np.where(mask[..., None], nrm[rows][np.maximum(index, 0)], 0.0)
+        try:
+            fit = fit_cylinder_batch(
+                P,
+                mask,
+                N,
+                axis_method=config.axis,
+                cylinder_method=config.cylinder,
+                circle_method=config.circle,
+                eps=config.ransac_eps_m,
+                ransac_iterations=config.ransac_iterations,
+                nls_iterations=config.nls_iterations,
+                normals_weight=config.normals_weight,
+                min_points=config.min_points_per_cylinder,
+                max_radius=config.max_dbh_m / 2.0,
+                rng=rng,
+            )
+            _store(fit, chunk, diameters, sigmas, rms, axes, centers, ok)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:  # one bad batch must not stop the run
+            log.warning("a batch of %d sub-slices failed (%s); its trees are marked fit_failed", len(chunk), exc)
+            failed_chunk[chunk] = True
+        done += len(chunk)
+        pos = end
+        if on_progress is not None:
+            on_progress(done, len(fit_groups))
+
+    d2 = diameters.reshape(T, C)
+    s2 = sigmas.reshape(T, C)
+    ok2 = ok.reshape(T, C)
+    dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting)
+    results = []
+    for t in range(T):
+        tid = int(slices.tree_ids[t])
+        cx, cy = slices.center_xy[t]
+        zg = float(slices.z_ground[t])
+        common = dict(tree_id=tid, z_ground=zg, n_points=int(n_points[t]))
+        if slices.status[t]:
+            results.append(TreeDbh(x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status=slices.status[t], reason=slices.reason[t], **common))
+            continue
+        k = int(ok2[t].sum())
+        counts_t = group_counts[t * C : (t + 1) * C]
+        if k == 0:
+            if failed_chunk[t * C : (t + 1) * C].any():
+                status, reason = "fit_failed", "the batched fit raised; see the log"
+            elif counts_t.max(initial=0) < config.min_points_per_cylinder:
+                status = "too_few_points"
+                reason = f"{int(n_points[t])} slice points; every sub-slice has fewer than {config.min_points_per_cylinder}"
+            else:
+                status, reason = "fit_failed", "no sub-slice gave a plausible cylinder (RANSAC inliers or radius out of range)"
+            results.append(TreeDbh(x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status=status, reason=reason,
+                                   cylinder_diameters_m=tuple(d2[t].tolist()), **common))
+            continue
+        sel = ok2[t]
+        ax = np.median(axes[t * C : (t + 1) * C][sel], axis=0)
+        ax = ax / np.linalg.norm(ax)
+        cen = centers[t * C : (t + 1) * C][sel]
+        # each cylinder's axis at the breast-height plane
+        at_bh = cen[:, :2] + axes[t * C : (t + 1) * C][sel][:, :2] * ((slices.breast_z[t] - cen[:, 2]) / axes[t * C : (t + 1) * C][sel][:, 2])[:, None]
+        x, y = np.median(at_bh, axis=0)
+        results.append(
+            TreeDbh(
+                x=float(x), y=float(y), dbh_m=float(dbh[t]), dbh_sigma_m=float(dbh_sigma[t]), status="ok",
+                cylinder_diameters_m=tuple(d2[t].tolist()), axis=(float(ax[0]), float(ax[1]), float(ax[2])),
+                rms_m=float(np.nanmedian(rms[t * C : (t + 1) * C][sel])), **common,
+            )
+        )
+    return results
+
+
+def _store(fit: CylinderBatch, chunk, diameters, sigmas, rms, axes, centers, ok) -> None:
+    diameters[chunk] = 2.0 * fit.radius
+    sigmas[chunk] = 2.0 * fit.radius_sigma
+    rms[chunk] = fit.rms
+    axes[chunk] = fit.axis
+    centers[chunk] = fit.center
+    ok[chunk] = fit.ok
+
+
+def estimate_trees(
+    points: np.ndarray,
+    boxes: list[TreeBox],
+    ground: GroundModel,
+    config: DbhConfig | None = None,
+    on_progress: ProgressCallback | None = None,
+) -> list[TreeDbh]:
+    """DBH of every box's tree in a map ``points (N, 3)`` over ``ground``; one result per box, in order."""
+    config = config or DbhConfig()
+    slices = select_slices(points, boxes, ground, config)
+    return fit_slices(slices, config, on_progress=on_progress)

@@ -1,0 +1,590 @@
+"""Circle and cylinder fitting, batched over many point sets at once (no I/O).
+
+Many small point sets (sub-slices of many trees) are fitted together: they are
+padded into arrays ``points (B, M, d)`` with a boolean ``mask (B, M)`` marking
+the real rows, so every fit below is a handful of numpy calls on the whole
+batch instead of a Python loop over trees.
+
+Methods (Tremblay et al., section "Least square cylinder fitting"):
+
+* circle fits: Hyper (Al-Sharadqah & Chernov 2009), Pratt (1987), Taubin (1991),
+  all in Chernov's SVD formulations;
+* PCA surface normals over the q nearest neighbours;
+* axis: A_N (vertical) or A_LLS (third right singular vector of the normals);
+* cylinder: C_NLS (geometric least squares, Levenberg-Marquardt in an
+  unconstrained 5-parameter local parametrisation) and C_NLSN (plus the
+  normals penalty sum (n_i . a)^2);
+* RANSAC on three-point circles with tolerance eps.
+
+Units: metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+CIRCLE_METHODS = ("hyper", "pratt", "taubin")
+
+_FLOAT_TINY = 1e-300
+
+
+# ---------------------------------------------------------------- batching
+
+
+def pad_groups(
+    values: np.ndarray,
+    group: np.ndarray,
+    n_groups: int,
+    max_per_group: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scatter rows ``values (N, d)`` into padded per-group arrays.
+
+    ``group (N,)`` holds each row's group in ``[0, n_groups)``. Returns
+    ``padded (n_groups, M, d)``, ``mask (n_groups, M)`` and ``index
+    (n_groups, M)`` (the source row of each slot, -1 for padding). Groups with
+    more than ``max_per_group`` rows keep a random subset (seeded by ``rng``).
+    """
+    values = np.asarray(values, float)
+    if values.ndim == 1:
+        values = values[:, None]
+    group = np.asarray(group, np.int64)
+    if rng is not None and max_per_group is not None:
+        order = np.lexsort((rng.random(len(group)), group))
+    else:
+        order = np.argsort(group, kind="stable")
+    sorted_group = group[order]
+    counts = np.bincount(sorted_group, minlength=n_groups)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank = np.arange(len(order)) - starts[sorted_group]
+    if max_per_group is not None:
+        keep = rank < max_per_group
+        order, sorted_group, rank = order[keep], sorted_group[keep], rank[keep]
+        counts = np.minimum(counts, max_per_group)
+    width = max(int(counts.max()) if n_groups else 0, 1)
+    padded = np.zeros((n_groups, width, values.shape[1]))
+    index = np.full((n_groups, width), -1, np.int64)
+    padded[sorted_group, rank] = values[order]
+    index[sorted_group, rank] = order
+    return padded, index >= 0, index
+
+
+def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 of ``values (B, M, d)`` using ``mask (B, M)``; NaN for empty sets."""
+    n = mask.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (values * mask[..., None]).sum(axis=1) / n[:, None]
+
+
+# ---------------------------------------------------------------- circles
+
+
+@dataclass(frozen=True)
+class CircleBatch:
+    """Circles fitted to B point sets: ``center (B, 2)``, ``radius (B,)``, ``ok (B,)``."""
+
+    center: np.ndarray
+    radius: np.ndarray
+    ok: np.ndarray
+
+
+def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "hyper") -> CircleBatch:
+    """Algebraic circle fits of B padded 2D point sets ``xy (B, M, 2)``.
+
+    ``method`` is ``hyper`` (Al-Sharadqah & Chernov 2009, unbiased on short
+    arcs), ``pratt`` or ``taubin``. Sets with fewer than 3 points, or
+    degenerate (collinear) ones, come back with ``ok`` False and NaN.
+    """
+    xy = np.asarray(xy, float)
+    if mask is None:
+        mask = np.ones(xy.shape[:2], bool)
+    if method not in CIRCLE_METHODS:
+        raise ValueError(f"unknown circle fit {method!r}; expected one of {CIRCLE_METHODS}")
+    B = xy.shape[0]
+    m = mask.astype(float)
+    n = m.sum(axis=1)
+    centroid = _masked_mean(xy, mask)
+    centroid = np.where(np.isfinite(centroid), centroid, 0.0)
+    X = (xy[..., 0] - centroid[:, None, 0]) * m
+    Y = (xy[..., 1] - centroid[:, None, 1]) * m
+    Z = X * X + Y * Y
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z_mean = Z.sum(axis=1) / np.maximum(n, 1)
+    if method == "taubin":
+        scale = 2.0 * np.sqrt(np.maximum(z_mean, _FLOAT_TINY))
+        Z0 = (Z - z_mean[:, None]) / scale[:, None] * m
+        design = np.stack([Z0, X, Y], axis=-1)
+        _, _, Vt = np.linalg.svd(design, full_matrices=False)
+        A3 = Vt[:, 2, :]
+        A0 = A3[:, 0] / scale
+        A = np.column_stack([A0, A3[:, 1], A3[:, 2], -z_mean * A0])
+    else:
+        design = np.stack([Z, X, Y, m], axis=-1)
+        _, S, Vt = np.linalg.svd(design, full_matrices=False)
+        V = np.swapaxes(Vt, 1, 2)
+        singular = S[:, 3] <= 1e-12 * S[:, 0]
+        Ninv = np.zeros((B, 4, 4))
+        Ninv[:, 1, 1] = Ninv[:, 2, 2] = 1.0
+        if method == "hyper":
+            Ninv[:, 0, 3] = Ninv[:, 3, 0] = 0.5
+            Ninv[:, 3, 3] = -2.0 * z_mean
+        else:  # pratt
+            Ninv[:, 0, 3] = Ninv[:, 3, 0] = -0.5
+        W = V @ (S[:, :, None] * Vt)
+        _, E = np.linalg.eigh(W @ Ninv @ W)
+        A_star = E[:, :, 1]
+        W_safe = W + singular[:, None, None] * np.eye(4)
+        A = np.linalg.solve(W_safe, A_star[..., None])[..., 0]
+        A = np.where(singular[:, None], V[:, :, 3], A)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        center = -A[:, 1:3] / (2.0 * A[:, :1]) + centroid
+        radius = np.sqrt(A[:, 1] ** 2 + A[:, 2] ** 2 - 4.0 * A[:, 0] * A[:, 3]) / np.abs(A[:, 0]) / 2.0
+    ok = (n >= 3) & np.isfinite(radius) & np.all(np.isfinite(center), axis=1) & (radius > 0)
+    center = np.where(ok[:, None], center, np.nan)
+    radius = np.where(ok, radius, np.nan)
+    return CircleBatch(center, radius, ok)
+
+
+def _fit_one_circle(xy, method: str) -> tuple[float, float, float]:
+    xy = np.asarray(xy, float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"expected points of shape (N, 2), got {xy.shape}")
+    fit = fit_circles(xy[None], None, method)
+    return float(fit.center[0, 0]), float(fit.center[0, 1]), float(fit.radius[0])
+
+
+def fit_circle_hyper(xy) -> tuple[float, float, float]:
+    """Hyper circle fit (Al-Sharadqah & Chernov 2009) of points (N, 2): ``(xc, yc, r)``, metres."""
+    return _fit_one_circle(xy, "hyper")
+
+
+def fit_circle_pratt(xy) -> tuple[float, float, float]:
+    """Pratt (1987) circle fit of points (N, 2): ``(xc, yc, r)``."""
+    return _fit_one_circle(xy, "pratt")
+
+
+def fit_circle_taubin(xy) -> tuple[float, float, float]:
+    """Taubin (1991) circle fit of points (N, 2): ``(xc, yc, r)``."""
+    return _fit_one_circle(xy, "taubin")
+
+
+def circle_residuals(xy: np.ndarray, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Signed point-to-circle distances (B, M) of padded points (B, M, 2)."""
+    return np.linalg.norm(xy - center[:, None, :], axis=-1) - radius[:, None]
+
+
+def circle_radius_sigma(xy: np.ndarray, mask: np.ndarray, center: np.ndarray, radius: np.ndarray, full: bool = False):
+    """RMS residual (B,) and the radius' standard error (B,) of geometric circle fits, metres.
+
+    Standard error from the linearised least-squares covariance
+    ``s^2 (J^T J)^-1`` with ``s^2 = sum d^2 / (n - 3)``; with ``full`` the
+    (B, 3, 3) covariance of ``(xc, yc, r)`` comes third.
+    """
+    m = mask.astype(float)
+    n = m.sum(axis=1)
+    diff = xy - center[:, None, :]
+    rho = np.maximum(np.linalg.norm(diff, axis=-1), 1e-12)
+    d = (rho - radius[:, None]) * m
+    J = np.concatenate([-diff / rho[..., None], -np.ones(rho.shape + (1,))], axis=-1) * m[..., None]
+    H = np.einsum("bmi,bmj->bij", J, J) + 1e-18 * np.eye(3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt((d**2).sum(axis=1) / n)
+        s2 = (d**2).sum(axis=1) / np.maximum(n - 3, 1)
+    cov = s2[:, None, None] * _safe_inverse(H)
+    sigma = np.sqrt(np.maximum(cov[:, 2, 2], 0.0))
+    return (rms, sigma, cov) if full else (rms, sigma)
+
+
+def _safe_inverse(H: np.ndarray) -> np.ndarray:
+    """Batched inverse that returns NaN (not an exception) for singular matrices."""
+    try:
+        return np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        out = np.full_like(H, np.nan)
+        for i in range(len(H)):  # only on the rare singular batch
+            try:
+                out[i] = np.linalg.inv(H[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def circles_from_three_points(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Circumcircles of point triples (..., 2): centres (..., 2) and radii (...); inf for collinear."""
+    ax, ay = p1[..., 0], p1[..., 1]
+    bx, by = p2[..., 0], p2[..., 1]
+    cx, cy = p3[..., 0], p3[..., 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    center = np.stack([ux, uy], axis=-1)
+    radius = np.hypot(ax - ux, ay - uy)
+    radius = np.where(np.isfinite(radius), radius, np.inf)
+    return center, radius
+
+
+def ransac_circles(
+    xy: np.ndarray,
+    mask: np.ndarray,
+    eps: float,
+    iterations: int,
+    rng: np.random.Generator,
+    max_radius: float = np.inf,
+    min_radius: float = 0.0,
+    score_points: int = 96,
+    work_budget: int = 4_000_000,
+) -> np.ndarray:
+    """RANSAC inliers (B, M) of padded 2D sets: the three-point circle with most points within ``eps``.
+
+    Each set draws ``iterations`` three-point circles; they are scored on a
+    random subset of at most ``score_points`` of its points (the count of
+    inliers there estimates the count over all points), and the best one's
+    inliers are then taken over all points. Hypotheses with a radius outside
+    ``[min_radius, max_radius]`` are skipped. Sets with fewer than 3 points
+    come back with no inliers.
+    """
+    B, M = mask.shape
+    n = mask.sum(axis=1)
+    centroid = np.where(np.isfinite(c := _masked_mean(xy, mask)), c, 0.0)
+    local = (xy - centroid[:, None, :]) * mask[..., None]
+    safe_n = np.maximum(n, 1)
+    S = min(score_points, M)
+    score_idx = np.floor(rng.random((B, S)) * safe_n[:, None]).astype(np.int64)
+    rows_all = np.arange(B)[:, None]
+    scored = local[rows_all, score_idx]  # (B, S, 2)
+    picks = np.floor(rng.random((B, iterations, 3)) * safe_n[:, None, None]).astype(np.int64)
+    p1, p2, p3 = (local[rows_all, picks[..., k]] for k in range(3))
+    center, radius = circles_from_three_points(p1, p2, p3)
+    plausible = (radius <= max_radius) & (radius >= min_radius)
+    lo2 = np.maximum(radius - eps, 0.0) ** 2
+    hi2 = (radius + eps) ** 2
+    score = np.zeros((B, iterations), np.int64)
+    chunk = max(1, work_budget // max(1, iterations * S))
+    for lo in range(0, B, chunk):
+        sl = slice(lo, min(B, lo + chunk))
+        dx = scored[sl, None, :, 0] - center[sl, :, None, 0]
+        dy = scored[sl, None, :, 1] - center[sl, :, None, 1]
+        d2 = dx * dx + dy * dy
+        score[sl] = ((d2 > lo2[sl, :, None]) & (d2 < hi2[sl, :, None])).sum(axis=2)
+    score = np.where(plausible, score, -1)
+    best = np.argmax(score, axis=1)
+    rows = np.arange(B)
+    bc = center[rows, best]
+    dx = local[..., 0] - bc[:, None, 0]
+    dy = local[..., 1] - bc[:, None, 1]
+    d2 = dx * dx + dy * dy
+    inliers = (d2 > lo2[rows, best][:, None]) & (d2 < hi2[rows, best][:, None]) & mask
+    inliers &= (score[rows, best] >= 0)[:, None] & (n >= 3)[:, None] & (inliers.sum(axis=1) >= 3)[:, None]
+    return inliers
+
+
+# ---------------------------------------------------------------- normals and axes
+
+
+def estimate_normals(points: np.ndarray, q: int) -> np.ndarray:
+    """Unit PCA surface normals (N, 3) of points (N, 3) from their ``q`` nearest neighbours.
+
+    The normal is the eigenvector of the smallest eigenvalue of the
+    neighbourhood covariance. Needs at least 3 points; with fewer than ``q``
+    points all of them are the neighbourhood.
+    """
+    points = np.asarray(points, float)
+    if len(points) < 3:
+        return np.full_like(points, np.nan)
+    k = min(q, len(points))
+    _, idx = cKDTree(points).query(points, k=k)
+    neighbours = points[idx]
+    centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    _, vectors = np.linalg.eigh(cov)
+    return vectors[:, :, 0]
+
+
+def axis_from_normals(normals: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """A_LLS axes (B, 3): the third right singular vector of each padded normals matrix, z >= 0."""
+    nm = np.where(mask[..., None], np.nan_to_num(normals), 0.0)
+    gram = np.einsum("bmi,bmj->bij", nm, nm)
+    _, vectors = np.linalg.eigh(gram)
+    axis = vectors[:, :, 0]
+    return axis * np.where(axis[:, 2:3] < 0, -1.0, 1.0)
+
+
+def orthonormal_frames(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (B, 3) each that complete the unit ``axis (B, 3)`` to a right-handed frame."""
+    helper = np.where(np.abs(axis[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(axis, e1)
+    return e1, e2
+
+
+# ---------------------------------------------------------------- cylinders
+
+
+@dataclass(frozen=True)
+class CylinderBatch:
+    """Cylinders fitted to B point sets.
+
+    ``axis (B, 3)`` unit, z >= 0; ``center (B, 3)`` a point on the axis at the
+    set's mean height along it; ``radius (B,)``; ``rms (B,)`` RMS residual;
+    ``radius_sigma (B,)`` the radius' standard error; ``n_used (B,)`` points
+    used (RANSAC inliers); ``ok (B,)``. Metres.
+    """
+
+    axis: np.ndarray
+    center: np.ndarray
+    radius: np.ndarray
+    rms: np.ndarray
+    radius_sigma: np.ndarray
+    n_used: np.ndarray
+    ok: np.ndarray
+    covariance: np.ndarray | None = None
+    inliers: np.ndarray | None = None
+
+    def position_covariance(self, along: np.ndarray | float = 0.0) -> np.ndarray:
+        """Covariance (B, 3, 3) of the axis point ``along`` metres from ``center`` along the axis.
+
+        Propagates the chart covariance: the point moves by ``s e1 + t e2``
+        and, through the tilt ``(u, v)``, by ``along (u e1 + v e2)``.
+        """
+        e1, e2 = orthonormal_frames(np.nan_to_num(self.axis) + np.array([0, 0, 1e-12]))
+        along = np.broadcast_to(np.asarray(along, float), (len(self.axis),))
+        G = np.zeros((len(self.axis), 3, 5))
+        G[:, :, 0] = along[:, None] * e1
+        G[:, :, 1] = along[:, None] * e2
+        G[:, :, 2] = e1
+        G[:, :, 3] = e2
+        cov = np.nan_to_num(self.covariance) if self.covariance is not None else np.zeros((len(G), 5, 5))
+        return G @ cov @ np.swapaxes(G, 1, 2)
+
+
+def _dot(components: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """Per-batch dot products (B, M) of channel-first points ``(3, B, M)`` with vectors ``(B, 3)``."""
+    return components[0] * vector[:, 0, None] + components[1] * vector[:, 1, None] + components[2] * vector[:, 2, None]
+
+
+def _cylinder_cost(P, m, a, c, r, normals, weight):
+    """Cost (B,) and the pieces the Jacobian needs; ``P`` and ``normals`` are channel-first (3, B, M)."""
+    w = P - c.T[:, :, None]
+    wa = _dot(w, a)
+    rho = np.sqrt(np.maximum((w * w).sum(0) - wa * wa, 1e-24))
+    d = (rho - r[:, None]) * m
+    cost = (d * d).sum(1)
+    if normals is not None:
+        na = _dot(normals, a) * m * weight
+        cost = cost + (na * na).sum(1)
+    return cost, w, wa, rho, d
+
+
+def fit_cylinders_nls(
+    points: np.ndarray,
+    mask: np.ndarray,
+    axis0: np.ndarray,
+    center0: np.ndarray,
+    radius0: np.ndarray,
+    normals: np.ndarray | None = None,
+    normals_weight: float = 1.0,
+    iterations: int = 10,
+):
+    """Batched non-linear least-squares cylinders (C_NLS; C_NLSN when ``normals`` are given).
+
+    Minimises ``sum (|(p_i - c) x a| - r)^2 [+ w^2 sum (n_i . a)^2]`` by
+    Levenberg-Marquardt. Each step works in an unconstrained 5-parameter
+    local chart around the current cylinder: the axis tilts by ``(u, v)``
+    along the two directions orthogonal to it, the axis point moves by
+    ``(s, t)`` in the plane orthogonal to it (so ``a . c`` stays fixed, the
+    gauge Lukacs et al. remove), and ``r`` changes; no constraint is ever
+    active. Returns ``axis, center, radius, rms, radius_sigma, covariance``;
+    ``covariance (B, 5, 5)`` is ``s^2 (J^T J)^-1`` of ``(u, v, s, t, r)`` in the
+    chart of the returned axis (``orthonormal_frames(axis)``).
+    """
+    m = mask.astype(float)
+    n = m.sum(axis=1)
+    a = axis0 / np.linalg.norm(axis0, axis=1, keepdims=True)
+    c = center0.astype(float).copy()
+    r = radius0.astype(float).copy()
+    P = np.moveaxis(np.where(mask[..., None], points, 0.0), -1, 0)
+    N = None if normals is None else np.moveaxis(np.where(mask[..., None], np.nan_to_num(normals), 0.0), -1, 0)
+    lam = np.full(len(a), 1e-3)
+    cost, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, N, normals_weight)
+    eye = np.eye(5)
+
+    def jacobian(a, w, wa, rho):
+        """J (B, 5, M): the derivatives of the point residuals in the chart at ``a``."""
+        e1, e2 = orthonormal_frames(a)
+        inv = m / rho
+        we1 = _dot(w, e1) * inv
+        we2 = _dot(w, e2) * inv
+        J = np.empty((len(a), 5, rho.shape[1]))
+        J[:, 0] = -wa * we1
+        J[:, 1] = -wa * we2
+        J[:, 2] = -we1
+        J[:, 3] = -we2
+        J[:, 4] = -m
+        return J, e1, e2
+
+    for _ in range(iterations):
+        J, e1, e2 = jacobian(a, w, wa, rho)
+        H = J @ np.swapaxes(J, 1, 2)
+        g = (J @ d[..., None])[..., 0]
+        if N is not None:
+            rn = _dot(N, a) * m * normals_weight
+            Jn = np.zeros((len(a), 2, rho.shape[1]))
+            Jn[:, 0] = _dot(N, e1) * m * normals_weight
+            Jn[:, 1] = _dot(N, e2) * m * normals_weight
+            H[:, :2, :2] += Jn @ np.swapaxes(Jn, 1, 2)
+            g[:, :2] += (Jn @ rn[..., None])[..., 0]
+        damped = H + lam[:, None, None] * (eye * np.diagonal(H, axis1=1, axis2=2)[:, None, :] + 1e-12 * eye)
+        try:
+            step = -np.linalg.solve(damped, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = -(_safe_inverse(damped) @ g[..., None])[..., 0]
+        step = np.nan_to_num(step)
+        a_new = a + step[:, :1] * e1 + step[:, 1:2] * e2
+        a_new /= np.linalg.norm(a_new, axis=1, keepdims=True)
+        c_new = c + step[:, 2:3] * e1 + step[:, 3:4] * e2
+        r_new = r + step[:, 4]
+        cost_new, w_new, wa_new, rho_new, d_new = _cylinder_cost(P, m, a_new, c_new, r_new, N, normals_weight)
+        better = cost_new < cost
+        a = np.where(better[:, None], a_new, a)
+        c = np.where(better[:, None], c_new, c)
+        r = np.where(better, r_new, r)
+        cost = np.where(better, cost_new, cost)
+        w = np.where(better[None, :, None], w_new, w)
+        wa = np.where(better[:, None], wa_new, wa)
+        rho = np.where(better[:, None], rho_new, rho)
+        d = np.where(better[:, None], d_new, d)
+        lam = np.where(better, lam / 3.0, lam * 4.0)
+
+    # keep the axis pointing up and the axis point at the set's mean height along the axis
+    a = a * np.where(a[:, 2:3] < 0, -1.0, 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_along = (_dot(P - c.T[:, :, None], a) * m).sum(1) / n
+    c = c + np.nan_to_num(mean_along)[:, None] * a
+    _, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, None, normals_weight)
+    J, _, _ = jacobian(a, w, wa, rho)
+    H = J @ np.swapaxes(J, 1, 2) + 1e-18 * eye
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sq = (d * d).sum(1)
+        rms = np.sqrt(sq / n)
+        s2 = sq / np.maximum(n - 5, 1)
+    covariance = s2[:, None, None] * _safe_inverse(H)
+    radius_sigma = np.sqrt(np.maximum(covariance[:, 4, 4], 0.0))
+    return a, c, np.abs(r), rms, radius_sigma, covariance
+
+
+def fit_cylinder_batch(
+    points: np.ndarray,
+    mask: np.ndarray,
+    normals: np.ndarray | None,
+    *,
+    axis_method: str = "A_N",
+    cylinder_method: str = "C_NLS",
+    circle_method: str = "hyper",
+    eps: float = 0.02,
+    ransac_iterations: int = 100,
+    nls_iterations: int = 10,
+    normals_weight: float = 1.0,
+    min_points: int = 8,
+    max_radius: float = 1.0,
+    rng: np.random.Generator | None = None,
+) -> CylinderBatch:
+    """The paper's per-slice pipeline on B padded sub-slices ``points (B, M, 3)``.
+
+    Axis (A_N or A_LLS from ``normals``), projection on the plane orthogonal
+    to it, RANSAC with tolerance ``eps``, algebraic circle fit on the
+    inliers, then optional C_NLS / C_NLSN refinement on the inliers starting
+    from that circle. A set with fewer than ``min_points`` points or inliers,
+    or a radius above ``max_radius``, is not ``ok``.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    B = len(points)
+    n_points = mask.sum(axis=1)
+    if axis_method == "A_N":
+        axis = np.tile([0.0, 0.0, 1.0], (B, 1))
+    elif axis_method == "A_LLS":
+        if normals is None:
+            raise ValueError("A_LLS needs normals")
+        axis = axis_from_normals(normals, mask)
+    else:
+        raise ValueError(f"unknown axis method {axis_method!r}")
+    if cylinder_method not in ("none", "C_NLS", "C_NLSN"):
+        raise ValueError(f"unknown cylinder method {cylinder_method!r}")
+    e1, e2 = orthonormal_frames(axis)
+    origin = np.nan_to_num(_masked_mean(points, mask))
+    local = points - origin[:, None, :]
+    xy = np.stack([np.einsum("bmi,bi->bm", local, e1), np.einsum("bmi,bi->bm", local, e2)], axis=-1)
+    xy = np.where(mask[..., None], xy, 0.0)
+
+    inliers = ransac_circles(xy, mask, eps, ransac_iterations, rng, max_radius=max_radius)
+    circle = fit_circles(xy, inliers, circle_method)
+    # one consensus refresh around the algebraic circle, then refit
+    refreshed = (np.abs(circle_residuals(xy, np.nan_to_num(circle.center), np.nan_to_num(circle.radius))) < eps) & mask
+    use_refresh = circle.ok & (refreshed.sum(1) >= inliers.sum(1))
+    inliers = np.where(use_refresh[:, None], refreshed, inliers)
+    circle = fit_circles(xy, inliers, circle_method)
+    n_used = inliers.sum(axis=1)
+    ok = circle.ok & (n_used >= min_points) & (n_points >= min_points)
+
+    centre2 = np.nan_to_num(circle.center)
+    radius = np.nan_to_num(circle.radius)
+    along = _masked_mean(np.einsum("bmi,bi->bm", local, axis)[..., None], inliers)[:, 0]
+    center3 = origin + centre2[:, :1] * e1 + centre2[:, 1:2] * e2 + np.nan_to_num(along)[:, None] * axis
+    if cylinder_method == "none":
+        rms, radius_sigma, circle_cov = circle_radius_sigma(xy, inliers, centre2, radius, full=True)
+        # the circle's (x, y, r) in the A_N/A_LLS frame are the chart's (s, t, r); the axis is not estimated
+        covariance = np.zeros((B, 5, 5))
+        covariance[:, 2:, 2:] = circle_cov
+    else:
+        use_normals = normals if cylinder_method == "C_NLSN" else None
+        if use_normals is not None and not np.all(np.isfinite(use_normals[mask])):
+            use_normals = np.nan_to_num(use_normals)
+        axis, center3, radius, rms, radius_sigma, covariance = fit_cylinders_nls(
+            local,
+            inliers,
+            axis,
+            center3 - origin,
+            radius,
+            normals=use_normals,
+            normals_weight=normals_weight,
+            iterations=nls_iterations,
+        )
+        # consensus refresh in 3D: a tilted stem seen along a vertical first guess
+        # keeps only a band of inliers, so re-select them around the cylinder and refit
+        w = local - center3[:, None, :]
+        wa = np.einsum("bmi,bi->bm", w, axis)
+        dist = np.sqrt(np.maximum((w * w).sum(-1) - wa * wa, 0.0)) - radius[:, None]
+        refreshed = (np.abs(dist) < eps) & mask
+        grow = refreshed.sum(1) > n_used
+        if np.any(grow):
+            inliers = np.where(grow[:, None], refreshed, inliers)
+            n_used = inliers.sum(axis=1)
+            axis, center3, radius, rms, radius_sigma, covariance = fit_cylinders_nls(
+                local,
+                inliers,
+                axis,
+                center3,
+                radius,
+                normals=use_normals,
+                normals_weight=normals_weight,
+                iterations=max(3, nls_iterations // 2),
+            )
+        center3 = center3 + origin
+    ok = ok & np.isfinite(radius) & (radius > 0) & (radius <= max_radius) & np.isfinite(rms)
+    nan = np.nan
+    return CylinderBatch(
+        axis=np.where(ok[:, None], axis, nan),
+        center=np.where(ok[:, None], center3, nan),
+        radius=np.where(ok, radius, nan),
+        rms=np.where(ok, rms, nan),
+        radius_sigma=np.where(ok, radius_sigma, nan),
+        n_used=n_used,
+        ok=ok,
+        covariance=np.where(ok[:, None, None], covariance, nan),
+        inliers=inliers & ok[:, None],
+    )

@@ -1,0 +1,169 @@
+"""Raster digital terrain model (DTM): the ground height under every tree.
+
+Per cell, a low percentile of the points' z (understory, trunks and branches
+are above the ground, so they do not pull it up); cells that stand out from
+the median of their 5x5 neighbourhood are rejected (a cell with no ground
+return, only a shrub or a trunk, or a low noise point); holes are filled by
+linear interpolation between the remaining cell centres (nearest cell outside
+their hull). A planar slope passes the median test unchanged, so steep terrain
+keeps its cells. Units: metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dbh.config import GroundConfig
+from treeslam.errors import InputError
+
+
+@dataclass(frozen=True)
+class GroundModel:
+    """A filled raster DTM.
+
+    ``origin (2,)`` is the x, y of cell (0, 0)'s lower corner; ``cell_m`` the
+    cell size; ``heights (ny, nx)`` the ground z at cell centres;
+    ``support (ny, nx)`` marks cells with map points within one cell (where
+    the DTM is measured, not extrapolated). A ``flat`` model (for
+    height-normalised maps) covers the whole plane.
+    """
+
+    origin: np.ndarray
+    cell_m: float
+    heights: np.ndarray
+    support: np.ndarray
+    flat: bool = False
+
+    @classmethod
+    def flat_ground(cls, z: float = 0.0) -> "GroundModel":
+        """The ground of a height-normalised map: ``z`` everywhere."""
+        return cls(np.zeros(2), 1.0, np.full((1, 1), float(z)), np.ones((1, 1), bool), flat=True)
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Ground height (N,) at points ``xy (N, 2)`` by bilinear interpolation (clamped at the edges)."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        if self.flat:
+            return np.full(len(xy), float(self.heights[0, 0]))
+        ny, nx = self.heights.shape
+        u = (xy[:, 0] - self.origin[0]) / self.cell_m - 0.5
+        v = (xy[:, 1] - self.origin[1]) / self.cell_m - 0.5
+        u = np.clip(u, 0.0, nx - 1.0)
+        v = np.clip(v, 0.0, ny - 1.0)
+        i0 = np.minimum(np.floor(u).astype(np.int64), max(nx - 2, 0))
+        j0 = np.minimum(np.floor(v).astype(np.int64), max(ny - 2, 0))
+        i1 = np.minimum(i0 + 1, nx - 1)
+        j1 = np.minimum(j0 + 1, ny - 1)
+        fu = u - i0
+        fv = v - j0
+        h = self.heights
+        return (
+            h[j0, i0] * (1 - fu) * (1 - fv)
+            + h[j0, i1] * fu * (1 - fv)
+            + h[j1, i0] * (1 - fu) * fv
+            + h[j1, i1] * fu * fv
+        )
+
+    def covers(self, xy: np.ndarray) -> np.ndarray:
+        """True (N,) where ``xy (N, 2)`` falls on a supported cell of the map."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        if self.flat:
+            return np.ones(len(xy), bool)
+        ny, nx = self.heights.shape
+        i = np.floor((xy[:, 0] - self.origin[0]) / self.cell_m).astype(np.int64)
+        j = np.floor((xy[:, 1] - self.origin[1]) / self.cell_m).astype(np.int64)
+        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        out = np.zeros(len(xy), bool)
+        out[inside] = self.support[j[inside], i[inside]]
+        return out
+
+    def height_above_ground(self, points: np.ndarray) -> np.ndarray:
+        """z above the DTM (N,) of points (N, 3)."""
+        return points[:, 2] - self.height_at(points[:, :2])
+
+
+def _neighbourhood_median(grid: np.ndarray, radius: int) -> np.ndarray:
+    """NaN-aware median over the (2r+1)^2 neighbourhood of each cell (centre excluded)."""
+    ny, nx = grid.shape
+    padded = np.pad(grid, radius, constant_values=np.nan)
+    shifts = [
+        padded[radius + dy : radius + dy + ny, radius + dx : radius + dx + nx]
+        for dy in range(-radius, radius + 1)
+        for dx in range(-radius, radius + 1)
+        if (dy, dx) != (0, 0)
+    ]
+    stack = np.stack(shifts)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(stack, axis=0)
+
+
+def build_dtm(points: np.ndarray, config: GroundConfig | None = None) -> GroundModel:
+    """Raster DTM of a map ``points (N, 3)``; raises ``InputError`` on an empty map."""
+    config = config or GroundConfig()
+    points = np.asarray(points, float)
+    if len(points) == 0:
+        raise InputError("cannot build a ground model from an empty map")
+    cell = config.cell_m
+    origin = points[:, :2].min(axis=0)
+    ij = np.floor((points[:, :2] - origin) / cell).astype(np.int64)
+    nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    flat_index = ij[:, 1] * nx + ij[:, 0]
+    # one float sort key (cell, then z) is faster than a two-key lexsort
+    z_span = float(np.ptp(points[:, 2])) + 1.0
+    order = np.argsort(flat_index * z_span + (points[:, 2] - points[:, 2].min()), kind="stable")
+    sorted_cells = flat_index[order]
+    counts = np.bincount(sorted_cells, minlength=nx * ny)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    occupied = counts > 0
+    pick = starts[occupied] + np.floor(config.percentile / 100.0 * (counts[occupied] - 1)).astype(np.int64)
+    grid = np.full(nx * ny, np.nan)
+    grid[occupied] = points[order[pick], 2]
+    grid = grid.reshape(ny, nx)
+    support = occupied.reshape(ny, nx)
+
+    # reject cells that stand out from their neighbourhood (twice: a cluster of bad cells shrinks)
+    radius = 2
+    for _ in range(2):
+        median = _neighbourhood_median(grid, radius)
+        bad = np.isfinite(grid) & np.isfinite(median) & (np.abs(grid - median) > config.max_step_m)
+        # a lone cell has no neighbours to compare with: keep it
+        grid = np.where(bad, np.nan, grid)
+
+    valid = np.isfinite(grid)
+    if not valid.any():
+        raise InputError("no ground cells left in the map")
+    if not valid.all():
+        grid = _fill_holes(grid, valid)
+    support = _dilate(support)
+    return GroundModel(origin=origin, cell_m=cell, heights=grid, support=support)
+
+
+def _fill_holes(grid: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Linear interpolation of NaN cells from valid cell centres; nearest valid cell outside their hull."""
+    from scipy.interpolate import griddata
+    from scipy.ndimage import distance_transform_edt
+
+    jj, ii = np.nonzero(valid)
+    hole_j, hole_i = np.nonzero(~valid)
+    filled = grid.copy()
+    if len(jj) >= 3 and np.ptp(jj) > 0 and np.ptp(ii) > 0:
+        try:
+            filled[hole_j, hole_i] = griddata(np.column_stack([ii, jj]), grid[jj, ii], np.column_stack([hole_i, hole_j]), method="linear")
+        except Exception:  # degenerate (collinear) cells: nearest fill below
+            pass
+    still = ~np.isfinite(filled)
+    if still.any():
+        _, (nj, ni) = distance_transform_edt(still, return_indices=True)
+        filled[still] = filled[nj[still], ni[still]]
+    return filled
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import binary_dilation
+
+    return binary_dilation(mask, structure=np.ones((3, 3), bool))

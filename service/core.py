@@ -1,0 +1,276 @@
+"""The transport-free service core: queues, the worker, the tree store, state and status.
+
+Live data (``service.node``) and bag replay (``service.replay``) both push
+``Envelope``s into ``ServiceCore.queues``; the same worker runs the same
+pipeline handlers, and the same ``_on_scan`` commits and hands tree and pose
+updates to listeners (the Zenoh publisher when serving).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import replace
+from typing import Callable, Protocol
+
+import numpy as np
+
+from service.ingest import IngestQueues, Worker
+from service.state import ServiceState
+from service.trees import TreeStore
+from slam.types import TreeRecord
+from treeslam import __version__
+from treeslam.geometry import quat_from_se3
+
+log = logging.getLogger(__name__)
+
+POSE_SCHEMA = "treeslam.pose/1"
+STATUS_SCHEMA = "treeslam.status/1"
+PIPELINE_STAT_KEYS = ("landmarks", "loop_closures", "skipped_factors", "keyframes", "fallbacks")
+
+
+class Listener(Protocol):
+    """Receives every committed update (the Zenoh node publishes them)."""
+
+    def on_trees(self, payloads: list[dict]) -> None: ...
+    def on_pose(self, payload: dict) -> None: ...
+
+
+def pose_payload(stamp: float, T_world_base: np.ndarray, status: str, reason: str, seq: int) -> dict:
+    """The JSON object published on ``<prefix>/pose`` (``docs/schema/pose.json``)."""
+    T = np.asarray(T_world_base, float)
+    qx, qy, qz, qw = (float(v) for v in quat_from_se3(T))
+    return {
+        "schema": POSE_SCHEMA,
+        "stamp": float(stamp),
+        "x": float(T[0, 3]),
+        "y": float(T[1, 3]),
+        "z": float(T[2, 3]),
+        "qx": qx,
+        "qy": qy,
+        "qz": qz,
+        "qw": qw,
+        "status": str(status),
+        "reason": str(reason),
+        "seq": int(seq),
+    }
+
+
+def _record(payload: dict, id_shift: int = 0) -> TreeRecord:
+    """A tree payload back into a ``TreeRecord`` (null numbers become NaN)."""
+    nan = float("nan")
+    return TreeRecord(
+        tree_id=int(payload["id"]) + id_shift,
+        x=float(payload["x"]),
+        y=float(payload["y"]),
+        z_ground=nan if payload["z_ground"] is None else float(payload["z_ground"]),
+        dbh_m=nan if payload["dbh_m"] is None else float(payload["dbh_m"]),
+        dbh_sigma_m=nan if payload["dbh_sigma_m"] is None else float(payload["dbh_sigma_m"]),
+        status=str(payload["status"]),
+        n_observations=int(payload["n_observations"]),
+        updated_at=float(payload["updated_at"]),
+    )
+
+
+def _changed(old: dict | None, new: TreeRecord, tol_m: float = 1e-3) -> bool:
+    """True if ``new`` differs from the published payload by more than ``tol_m`` or in status."""
+    if old is None or old["status"] != new.status:
+        return True
+    pairs = [(old["x"], new.x), (old["y"], new.y), (old["dbh_m"], new.dbh_m)]
+    for a, b in pairs:
+        if (a is None) != (not np.isfinite(b)) or (a is not None and abs(a - b) > tol_m):
+            return True
+    return False
+
+
+class ServiceCore:
+    """Everything the service does except Zenoh. ``start()``, push envelopes, ``stop()``.
+
+    With ``state_dir`` (``treeslam serve`` passes ``service.state.dir``) the tree list is restored at start (queries answer it
+    at once), each scan's tree updates are committed before listeners see
+    them, and the pipeline is checkpointed every ``checkpoint_interval_s``
+    when it offers ``state()``/``restore()``.
+    """
+
+    def __init__(self, config, pipeline, state_dir: str | None = None):
+        self.config = config
+        self.service = config.service
+        self.pipeline = pipeline
+        self.queues = IngestQueues(self.service.queues)
+        self.store = TreeStore()
+        self.listeners: list[Listener] = []
+        self.started_at = time.monotonic()
+        self.pose_seq = 0
+        self.last_pose: dict | None = None
+        self.pipeline_stats: dict = {}
+        self.id_offset = 0
+        self.resumed = False
+        self._last_checkpoint = time.monotonic()
+        self._last_live_trees = time.monotonic()
+        self._scans_since_live_trees = 0
+        self._last_stamp = 0.0
+        self._scans_since_checkpoint = 0
+        self._lock = threading.Lock()
+        self.state = ServiceState(state_dir) if state_dir else None
+        if self.state is not None:
+            self._restore()
+        self.worker = Worker(pipeline, self.queues, on_scan=self._on_scan, on_idle=self._maybe_checkpoint)
+
+    # --- restart ----------------------------------------------------------
+    def _restore(self) -> None:
+        stored = self.state.load()
+        self.store.load(stored.trees)
+        max_id = max((t["id"] for t in stored.trees), default=-1)
+        restored = False
+        if stored.pipeline_state is not None and hasattr(self.pipeline, "restore"):
+            try:
+                self.pipeline.restore(stored.pipeline_state)
+                restored = True
+            except Exception as exc:
+                log.warning("could not restore the pipeline checkpoint (%s); mapping starts afresh", exc)
+        if restored:
+            self.id_offset = int(stored.meta.get("id_offset", 0))
+            self._last_stamp = float(stored.meta.get("checkpoint_stamp", 0.0))
+        else:
+            # a fresh pipeline numbers trees from 0 again: shift its ids past every stored one
+            self.id_offset = max_id + 1
+        self.resumed = restored
+        self.pose_seq = int(stored.meta.get("pose_seq", 0))
+        log.info("state: %d stored trees, pipeline %s, id offset %d", len(stored.trees), "resumed" if restored else "fresh", self.id_offset)
+
+    # --- worker hooks -----------------------------------------------------
+    def _records(self, records: list[TreeRecord]) -> list[TreeRecord]:
+        if not self.id_offset:
+            return list(records)
+        return [replace(r, tree_id=r.tree_id + self.id_offset) for r in records]
+
+    def publish_trees(self, records: list[TreeRecord]) -> list[dict]:
+        """Apply tree records to the store, commit them, then hand them to listeners."""
+        payloads = self.store.apply(self._records(records))
+        if self.state is not None:
+            self.state.commit_scan(payloads, self._meta())
+        for listener in self.listeners:
+            listener.on_trees(payloads)
+        return payloads
+
+    def _meta(self) -> dict:
+        return {"seq": self.store.seq, "id_offset": self.id_offset, "last_stamp": self._last_stamp, "pose_seq": self.pose_seq}
+
+    def _on_scan(self, scan, result) -> None:
+        self._last_stamp = float(result.stamp)
+        self._scans_since_checkpoint += 1
+        self.pose_seq += 1
+        pose = pose_payload(result.stamp, result.T_world_base, result.status, result.reason, self.pose_seq)
+        self.last_pose = pose
+        self.pipeline_stats = dict(self.pipeline.stats())
+        self._scans_since_live_trees += 1
+        changed = list(result.trees_changed)
+        if changed:
+            self.publish_trees(changed)
+        elif self._live_trees_due():
+            self.refresh_trees_from_map()
+        for listener in self.listeners:
+            listener.on_pose(pose)
+
+    def _live_trees_due(self) -> bool:
+        interval = self.service.live_trees_interval_s
+        if not interval or self.config.slam.mode == "graph" or not self._scans_since_live_trees:
+            return False
+        return time.monotonic() - self._last_live_trees >= interval
+
+    def refresh_trees_from_map(self) -> list[dict]:
+        """icp mode: DBH on the map so far; publish new or changed trees (ids kept by nearest stem)."""
+        from slam.trees import trees_on_map
+
+        self._last_live_trees = time.monotonic()
+        self._scans_since_live_trees = 0
+        current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
+        points = self.pipeline.map_points()
+        if not len(points):
+            return []
+        found = [replace(t, updated_at=self._last_stamp) for t in trees_on_map(points, self.config, landmarks=current)]
+        changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
+        return self.publish_trees(changed)
+
+    def publish_final_trees(self, trees: list[TreeRecord]) -> list[dict]:
+        """The ``MapResult`` trees of a finished run: ids matched to the published ones by nearest stem
+        (graph mode already keeps landmark ids), then published where they changed."""
+        from slam.trees import _keep_landmark_ids  # the front end's nearest-stem id matching
+
+        current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
+        if self.config.slam.mode != "graph" and current:
+            trees = _keep_landmark_ids(list(trees), current)
+        changed = [t for t in trees if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
+        return self.publish_trees(changed)
+
+    def _maybe_checkpoint(self, force: bool = False) -> None:
+        if self.state is None:
+            return
+        due = time.monotonic() - self._last_checkpoint >= self.service.state.checkpoint_interval_s
+        if not (force or (due and self._scans_since_checkpoint)):
+            return
+        self._last_checkpoint = time.monotonic()
+        self._last_live_trees = time.monotonic()
+        self._scans_since_live_trees = 0
+        self._scans_since_checkpoint = 0
+        if hasattr(self.pipeline, "state"):
+            seconds = self.state.checkpoint(self.pipeline.state(), self._last_stamp, self._meta())
+            log.info("checkpoint at %.3f took %.1f ms", self._last_stamp, seconds * 1e3)
+        else:
+            self.state.commit_scan([], self._meta())
+
+    # --- lifecycle --------------------------------------------------------
+    def start(self) -> None:
+        """Start the worker thread."""
+        self.started_at = time.monotonic()
+        self.worker.start()
+
+    def stop(self, timeout: float = 30.0) -> bool:
+        """Refuse new input, drain the queues, checkpoint and close the state; True if drained in time."""
+        self.queues.close()
+        drained = self.worker.join(timeout)
+        if self.state is not None:
+            try:
+                if drained:
+                    self._maybe_checkpoint(force=True)
+            finally:
+                self.state.close()
+                self.state = None
+        return drained
+
+    # --- status -----------------------------------------------------------
+    def status(self) -> dict:
+        """The ``<prefix>/status`` payload (``docs/schema/status.json``)."""
+        counters = dict(self.queues.counters)
+        counters.update(self.worker.counters)
+        stats = dict(self.pipeline_stats)
+        rejected = {k[len("rejected_"):]: int(v) for k, v in counters.items() if k.startswith("rejected_")}
+        state = None
+        if self.state is not None:
+            state = {
+                "path": str(self.state.path),
+                "last_checkpoint_ms": None if self.state.last_checkpoint_s is None else round(self.state.last_checkpoint_s * 1e3, 3),
+                "last_commit_ms": None if self.state.last_commit_s is None else round(self.state.last_commit_s * 1e3, 3),
+                "resumed": self.resumed,
+            }
+        return {
+            "schema": STATUS_SCHEMA,
+            "version": __version__,
+            "prefix": self.service.key_prefix,
+            "uptime_s": round(time.monotonic() - self.started_at, 3),
+            "rates_hz": self.queues.rates(),
+            "queues": self.queues.depths(),
+            "received": {k: int(counters.get(f"received_{k}", 0)) for k in ("lidar", "imu", "odom")},
+            "handled": {k: int(counters.get(f"handled_{k}", 0)) for k in ("lidar", "imu", "odom")},
+            "dropped_scans": int(counters.get("dropped_scans", 0)),
+            "rejected": rejected,
+            "nan_points_dropped": int(counters.get("nan_points_dropped", 0)),
+            "trees": len(self.store.snapshot()),
+            "tree_seq": self.store.seq,
+            "worker_busy_s": round(self.worker.busy_s, 3),
+            **{k: stats.get(k) for k in PIPELINE_STAT_KEYS},
+            "pipeline": {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))},
+            "state": state,
+            "last_pose": self.last_pose,
+        }

@@ -1,0 +1,322 @@
+"""From Zenoh callbacks (or a bag) to the pipeline: bounded hand-over queues and the one worker.
+
+Callbacks only check the payload size and push an ``Envelope``; CDR decoding
+runs on the worker thread. Lidar goes into a ring that drops the oldest scan
+when full (live) or blocks the producer (bag replay), so a slow pipeline
+costs whole scans, never a half-read one. IMU and odometry are never dropped:
+their queue is unbounded but monitored (depth, high-water mark, a warning
+above ``inertial_warn_depth``). Blocking a Zenoh callback would stall every
+subscription of the session, and one hour of 200 Hz IMU plus 50 Hz odometry
+is under 100 MB, so an unbounded queue is the safer choice; the worker only
+falls behind on inertial data if it cannot keep up with the lidar anyway, and
+then the ring drops scans first.
+
+The worker feeds the pipeline in time order: before a scan it feeds every
+IMU/odometry sample up to the scan's last point time (waiting up to
+``sync_timeout_s`` for it while the inertial streams are live). Samples whose
+stamp goes backwards or repeats are counted and skipped, as are undecodable,
+wrong-type, oversized and empty messages; nothing raises out of the worker.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from service.config import QueueConfig
+
+log = logging.getLogger(__name__)
+
+ROS_TYPES = {"lidar": "sensor_msgs/msg/PointCloud2", "imu": "sensor_msgs/msg/Imu", "odom": "nav_msgs/msg/Odometry"}
+"""ROS 2 message type expected on each input."""
+INERTIAL_LIVE_S = 1.0
+"""A scan waits for IMU/odometry only if some arrived within this many seconds (wall clock)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """One input message as handed over: raw CDR bytes (live) or an already decoded object (replay)."""
+
+    kind: str
+    """``lidar``, ``imu`` or ``odom``."""
+    received: float
+    """Wall-clock arrival time (s, ``time.monotonic``)."""
+    payload: bytes | None = None
+    message: Any = None
+
+
+class IngestQueues:
+    """The lidar ring and the inertial queue, with counters; thread-safe, one condition for both."""
+
+    def __init__(self, config: QueueConfig):
+        self.config = config
+        self._cond = threading.Condition()
+        self._lidar: deque[Envelope] = deque()
+        self._inertial: deque[Envelope] = deque()
+        self._closed = False
+        self.counters: Counter = Counter()
+        self.inertial_high_water = 0
+        self.last_inertial = -float("inf")
+        self._arrivals: dict[str, deque[float]] = {k: deque(maxlen=512) for k in ROS_TYPES}
+
+    def push(self, envelope: Envelope, block: bool = False, timeout: float | None = None) -> bool:
+        """Queue one message; a full lidar ring drops its oldest scan (``block=False``) or waits (replay).
+
+        Returns False only when the queues are closed (or a blocking put timed out).
+        """
+        with self._cond:
+            if self._closed:
+                self.counters[f"rejected_closed_{envelope.kind}"] += 1
+                return False
+            self.counters[f"received_{envelope.kind}"] += 1
+            self._arrivals[envelope.kind].append(envelope.received)
+            if envelope.kind == "lidar":
+                if len(self._lidar) >= self.config.lidar_ring:
+                    if block:
+                        ok = self._cond.wait_for(lambda: len(self._lidar) < self.config.lidar_ring or self._closed, timeout)
+                        if not ok or self._closed:
+                            return False
+                    else:
+                        self._lidar.popleft()
+                        self.counters["dropped_scans"] += 1
+                self._lidar.append(envelope)
+            else:
+                self._inertial.append(envelope)
+                self.last_inertial = envelope.received
+                depth = len(self._inertial)
+                if depth > self.inertial_high_water:
+                    self.inertial_high_water = depth
+                    if depth == self.config.inertial_warn_depth:
+                        log.warning("IMU/odometry backlog reached %d messages: the worker is falling behind", depth)
+            self._cond.notify_all()
+            return True
+
+    def reject(self, kind: str, reason: str) -> None:
+        """Count a message refused before queueing (oversized, unknown key)."""
+        with self._cond:
+            self.counters[f"received_{kind}"] += 1
+            self.counters[f"rejected_{reason}_{kind}"] += 1
+
+    def take(self, timeout: float) -> tuple[list[Envelope], Envelope | None, bool]:
+        """Wait up to ``timeout`` s for work: (all queued inertial, the oldest scan or None, closed)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._lidar or self._inertial or self._closed, timeout)
+            inertial = list(self._inertial)
+            self._inertial.clear()
+            scan = self._lidar.popleft() if self._lidar else None
+            if scan is not None:
+                self._cond.notify_all()  # a blocked replay producer may continue
+            return inertial, scan, self._closed and not self._lidar and not self._inertial and scan is None
+
+    def wait_inertial(self, timeout: float) -> list[Envelope]:
+        """Wait up to ``timeout`` s for IMU/odometry and take what is queued."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._inertial or self._closed, timeout)
+            out = list(self._inertial)
+            self._inertial.clear()
+            return out
+
+    def inertial_live(self) -> bool:
+        """True while IMU/odometry keep arriving (so a scan should wait for its sweep to be covered)."""
+        return time.monotonic() - self.last_inertial < INERTIAL_LIVE_S
+
+    def close(self) -> None:
+        """Refuse new input; the worker drains what is queued and stops."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def depths(self) -> dict[str, int]:
+        """Current queue depths (messages)."""
+        with self._cond:
+            return {"lidar": len(self._lidar), "inertial": len(self._inertial), "inertial_high_water": self.inertial_high_water}
+
+    def rates(self, window_s: float = 10.0) -> dict[str, float]:
+        """Arrival rates (Hz) per input over the last ``window_s`` seconds."""
+        now = time.monotonic()
+        with self._cond:
+            out = {}
+            for kind, times in self._arrivals.items():
+                recent = [t for t in times if now - t <= window_s]
+                span = (recent[-1] - recent[0]) if len(recent) > 1 else 0.0
+                out[kind] = round((len(recent) - 1) / span, 3) if span > 0 else 0.0
+            return out
+
+
+class Decoder:
+    """CDR bytes -> typed objects through rosbags' ROS 2 typestore and ``slam.decode``."""
+
+    def __init__(self):
+        from rosbags.typesys import Stores, get_typestore
+
+        from slam.decode import imu_from_ros, odom_from_ros, scan_from_ros
+
+        self.typestore = get_typestore(Stores.ROS2_HUMBLE)
+        self._convert = {"lidar": scan_from_ros, "imu": imu_from_ros, "odom": odom_from_ros}
+
+    def decode(self, envelope: Envelope):
+        """(typed object, non-finite points dropped) of an envelope; raises on malformed CDR or the wrong type."""
+        if envelope.message is not None:
+            return envelope.message, 0
+        ros = self.typestore.deserialize_cdr(envelope.payload, ROS_TYPES[envelope.kind])
+        typed = self._convert[envelope.kind](ros)
+        dropped = int(ros.width) * int(ros.height) - len(typed) if envelope.kind == "lidar" else 0
+        return typed, dropped
+
+
+class Worker:
+    """The one thread that runs the pipeline: decode, order, validate, ``handle_*``, then ``on_scan``.
+
+    ``on_scan(scan, result)`` is called after each handled scan (the service
+    publishes and checkpoints there); ``on_idle()`` every loop turn (periodic
+    checkpoints). Exceptions from either or from the pipeline are logged and
+    counted, never raised.
+    """
+
+    def __init__(
+        self,
+        pipeline,
+        queues: IngestQueues,
+        on_scan: Callable[[Any, Any], None] | None = None,
+        on_idle: Callable[[], None] | None = None,
+    ):
+        self.pipeline = pipeline
+        self.queues = queues
+        self.on_scan = on_scan
+        self.on_idle = on_idle
+        self.decoder = Decoder()
+        self.counters: Counter = Counter()
+        self._pending: list[tuple[float, int, str, Any]] = []  # (stamp, n, kind, msg) inertial not yet fed
+        self._n = 0
+        self._last_fed: dict[str, float] = {}
+        self._pending_last: dict[str, float] = {}
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.busy_s = 0.0
+
+    # --- thread control -------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self.run, name="treeslam-worker", daemon=True)
+        self._thread.start()
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the worker to drain and stop (after ``queues.close()``); True if it stopped."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def run(self) -> None:
+        """Loop until the queues are closed and drained."""
+        while True:
+            inertial, scan_env, finished = self.queues.take(timeout=0.1)
+            start = time.perf_counter()
+            self._accept_inertial(inertial)
+            if scan_env is not None:
+                self._process_scan(scan_env)
+            if finished:
+                self._feed_inertial_until(float("inf"))
+                self.busy_s += time.perf_counter() - start
+                break
+            self.busy_s += time.perf_counter() - start
+            self._call(self.on_idle)
+
+    # --- steps ----------------------------------------------------------
+    def _call(self, fn, *args) -> None:
+        if fn is None:
+            return
+        try:
+            fn(*args)
+        except Exception:
+            self.counters["callback_errors"] += 1
+            log.exception("service callback failed")
+
+    def _decode(self, envelope: Envelope):
+        try:
+            msg, nonfinite = self.decoder.decode(envelope)
+        except Exception as exc:
+            reason = "decode_error"
+            self.counters[f"rejected_{reason}_{envelope.kind}"] += 1
+            if self.counters[f"rejected_{reason}_{envelope.kind}"] <= 5:
+                log.warning("rejected a %s message (malformed CDR or wrong type?): %s", envelope.kind, str(exc)[:200])
+            return None
+        if nonfinite:
+            self.counters["scans_with_nan"] += 1
+            self.counters["nan_points_dropped"] += nonfinite
+        return msg
+
+    def _accept_inertial(self, envelopes: list[Envelope]) -> None:
+        for env in envelopes:
+            msg = self._decode(env)
+            if msg is None:
+                continue
+            stamp = float(msg.stamp)
+            last = max(self._last_fed.get(env.kind, -float("inf")), self._pending_last.get(env.kind, -float("inf")))
+            if stamp == last:
+                self.counters[f"rejected_duplicate_{env.kind}"] += 1
+                continue
+            if stamp < self._last_fed.get(env.kind, -float("inf")):
+                self.counters[f"rejected_backwards_{env.kind}"] += 1
+                continue
+            self._pending_last[env.kind] = max(stamp, self._pending_last.get(env.kind, -float("inf")))
+            heapq.heappush(self._pending, (stamp, self._n, env.kind, msg))
+            self._n += 1
+
+    def _feed_inertial_until(self, t_end: float) -> None:
+        handlers = {"imu": self.pipeline.handle_imu, "odom": self.pipeline.handle_odom}
+        while self._pending and self._pending[0][0] <= t_end:
+            stamp, _, kind, msg = heapq.heappop(self._pending)
+            if stamp <= self._last_fed.get(kind, -float("inf")):
+                self.counters[f"rejected_duplicate_{kind}" if stamp == self._last_fed[kind] else f"rejected_backwards_{kind}"] += 1
+                continue
+            self._last_fed[kind] = stamp
+            try:
+                handlers[kind](stamp, msg)
+                self.counters[f"handled_{kind}"] += 1
+            except Exception as exc:
+                self.counters[f"pipeline_errors_{kind}"] += 1
+                log.warning("pipeline rejected a %s sample at %.3f: %s", kind, stamp, exc)
+
+    def _covered(self, t_end: float) -> bool:
+        kinds = {k for _, _, k, _ in self._pending} | set(self._last_fed)
+        return all(max(self._pending_last.get(k, -1e300), self._last_fed.get(k, -1e300)) >= t_end for k in kinds)
+
+    def _process_scan(self, envelope: Envelope) -> None:
+        scan = self._decode(envelope)
+        if scan is None:
+            return
+        stamp = float(scan.stamp)
+        last = self._last_fed.get("lidar", -float("inf"))
+        if stamp <= last:
+            self.counters["rejected_duplicate_lidar" if stamp == last else "rejected_backwards_lidar"] += 1
+            return
+        if len(scan) == 0:
+            self.counters["rejected_empty_lidar"] += 1
+            return
+        t_end = scan.t_end
+        deadline = time.monotonic() + self.queues.config.sync_timeout_s
+        while not self._covered(t_end) and self.queues.inertial_live() and not self.queues.closed:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.counters["scans_without_full_inertial"] += 1
+                break
+            self._accept_inertial(self.queues.wait_inertial(remaining))
+        self._feed_inertial_until(t_end)
+        self._last_fed["lidar"] = stamp
+        try:
+            result = self.pipeline.handle_scan(stamp, scan)
+        except Exception as exc:
+            self.counters["pipeline_errors_lidar"] += 1
+            log.warning("pipeline failed on the scan at %.3f: %s", stamp, exc)
+            return
+        self.counters["handled_lidar"] += 1
+        self._call(self.on_scan, scan, result)

@@ -1,0 +1,123 @@
+"""Velodyne HDL-32E model: motion-distorted sweeps ray cast against the forest (open3d / Embree).
+
+Each firing (all 32 lasers at one azimuth) has its own time; its ray origin
+and directions come from the sensor pose at that time, so a sweep taken while
+the vehicle moves is distorted exactly like a real one. The returned points
+are in the lidar frame *at each point's own time* (what the driver publishes):
+``point = direction_in_lidar_frame * measured_range``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.config import LidarModel
+from sim.forest import CLASS_NAMES, STEM, Forest
+from slam.types import Scan
+
+N_LASERS = 32
+ELEVATION_MIN_DEG, ELEVATION_MAX_DEG = -30.67, 10.67
+FIRING_SHARES_TIME = True
+"""All 32 lasers of a firing carry the firing's time: the real 1.152 us stagger between lasers moves a
+point by under 40 um at 1 m/s, and one time per firing keeps every ray exactly at its pose."""
+
+
+@dataclass
+class ScanHits:
+    """World-frame detail of one simulated sweep, aligned with the ``Scan``'s points."""
+
+    world_points: np.ndarray
+    """Measured points placed with the exact per-point sensor pose (N,3) float64, world frame."""
+    classes: np.ndarray
+    """What each return hit (N,) uint8: index into ``sim.forest.CLASS_NAMES``."""
+    tree_index: np.ndarray
+    """Index into ``Forest.trees`` for stem hits, -1 otherwise (N,) int32."""
+
+
+class Hdl32:
+    """The HDL-32E beam pattern and noise model, mounted at ``T_base_lidar`` on the vehicle."""
+
+    def __init__(self, model: LidarModel, T_base_lidar: np.ndarray, frame_id: str = "velodyne"):
+        self.model = model
+        self.frame_id = frame_id
+        self.T_base_lidar = np.asarray(T_base_lidar, float)
+        self.period = 1.0 / model.rate_hz
+        self.n_firings = int(round(360.0 / model.azimuth_step_deg))
+        elevation = np.radians(np.linspace(ELEVATION_MIN_DEG, ELEVATION_MAX_DEG, N_LASERS))
+        # spins clockwise seen from above, starting behind the vehicle: the seam is at the back
+        azimuth = np.pi - 2 * np.pi * np.arange(self.n_firings) / self.n_firings
+        ce, se = np.cos(elevation), np.sin(elevation)
+        self.directions = np.stack(
+            [np.cos(azimuth)[:, None] * ce[None, :], np.sin(azimuth)[:, None] * ce[None, :], np.broadcast_to(se, (self.n_firings, N_LASERS))],
+            axis=-1,
+        )  # (F, 32, 3) unit vectors in the lidar frame
+        self.firing_times = np.arange(self.n_firings) * (self.period / self.n_firings)
+        self.point_times = np.repeat(self.firing_times[:, None], N_LASERS, axis=1).astype(np.float32)
+        self.rings = np.broadcast_to(np.arange(N_LASERS, dtype=np.uint16), (self.n_firings, N_LASERS))
+
+    @property
+    def n_rays(self) -> int:
+        return self.n_firings * N_LASERS
+
+    def firing_poses(self, trajectory, t_start: float, knot_every: int = 10) -> np.ndarray:
+        """T_world_lidar (F,4,4) of every firing of the sweep starting at ``t_start``.
+
+        The trajectory is evaluated every ``knot_every`` firings (0.44 ms) and
+        interpolated linearly in between: the error is below a micrometre and a
+        microradian at 1 m/s, and it is 10x cheaper than evaluating every firing.
+        """
+        knots = np.arange(0, self.n_firings + knot_every, knot_every)
+        knot_poses = trajectory.sensor_poses(t_start + knots * (self.period / self.n_firings), self.T_base_lidar)
+        i = np.arange(self.n_firings)
+        seg = i // knot_every
+        w = ((i - seg * knot_every) / knot_every)[:, None, None]
+        return knot_poses[seg] * (1 - w) + knot_poses[seg + 1] * w
+
+    def sweep(self, forest: Forest, trajectory, t_start: float, rng: np.random.Generator, stamp: float) -> tuple[Scan, ScanHits]:
+        """Simulate the sweep starting at run time ``t_start`` (s); ``stamp`` is its ROS time (s)."""
+        import open3d as o3d
+
+        poses = self.firing_poses(trajectory, t_start)  # (F,4,4) T_world_lidar
+        dirs_world = np.matmul(self.directions, np.swapaxes(poses[:, :3, :3], 1, 2))  # (F,32,3)
+        origins = np.broadcast_to(poses[:, None, :3, 3], dirs_world.shape)
+        rays = np.empty(dirs_world.shape[:2] + (6,), np.float32)
+        rays[..., :3] = origins
+        rays[..., 3:] = dirs_world
+        rays = rays.reshape(-1, 6)
+        hit = forest.scene.cast_rays(o3d.core.Tensor(rays))
+        t_hit = hit["t_hit"].numpy()
+        geometry = hit["geometry_ids"].numpy()
+        primitive = hit["primitive_ids"].numpy()
+        normals = hit["primitive_normals"].numpy()
+
+        m = self.model
+        d_flat = dirs_world.reshape(-1, 3)
+        valid = np.flatnonzero(np.isfinite(t_hit) & (t_hit >= m.min_range_m) & (t_hit <= m.max_range_m))
+        cos_incidence = np.abs(np.sum(normals[valid] * d_flat[valid], axis=1))
+        lost = rng.random(len(valid)) < m.dropout_probability * (1.0 + (cos_incidence < 0.2))
+        idx = valid[~lost]
+        cos_incidence = cos_incidence[~lost]
+        measured = t_hit[idx].astype(np.float64) + rng.standard_normal(len(idx)) * m.range_sigma_m
+        classes = geometry[idx].astype(np.uint8)
+        prim = primitive[idx]
+        is_stem = classes == STEM
+        tree_index = np.full(len(idx), -1, np.int32)
+        tree_index[is_stem] = forest.tree_of_stem_triangle(prim[is_stem])
+        reflect = np.array([forest.reflectivity.get(k, 0.3) for k in range(len(CLASS_NAMES))], np.float32)[classes]
+        reflect[is_stem] = forest.stem_reflectivity[tree_index[is_stem]]
+        intensity = np.clip(255.0 * reflect * (0.3 + 0.7 * cos_incidence) + rng.normal(0.0, 3.0, len(idx)), 0.0, 255.0)
+
+        local_dirs = self.directions.reshape(-1, 3)[idx]
+        points = (local_dirs * measured[:, None]).astype(np.float32)
+        world = origins.reshape(-1, 3)[idx] + d_flat[idx] * measured[:, None]
+        scan = Scan(
+            stamp=float(stamp),
+            points=points,
+            times=self.point_times.reshape(-1)[idx],
+            intensity=intensity.astype(np.float32),
+            ring=self.rings.reshape(-1)[idx].copy(),
+            frame_id=self.frame_id,
+        )
+        return scan, ScanHits(world, classes, tree_index)

@@ -1,0 +1,474 @@
+"""``GraphBackend``: the GTSAM/ISAM2 back end behind ``Pipeline`` in ``mode: graph``.
+
+States at keyframes: X (Pose3, base in the map frame), V (world velocity),
+B (IMU bias); trunk landmarks L (Point2, see ``slam.graph.factors``).
+Between consecutive keyframes: the front end's ICP step (its information),
+wheel odometry (skid-steer noise) and IMU preintegration (CombinedImuFactor).
+ISAM2 gets only the new factors and values at each keyframe. Non-keyframe
+poses are their keyframe's optimised pose times the front end's relative
+motion. Every factor that cannot be added is counted in ``skipped_factors``
+with its reason, and the graph always stays connected.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter, deque
+from typing import Any
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+
+from slam.frame import Frame, FrameResult
+from slam.graph.config import GraphConfig
+from slam.graph.factors import between_pose_factor, landmark_merge_factor, trunk_factor
+from slam.graph.imu import ImuBuffer, imu_factor, predict
+from slam.graph.landmarks import Landmark, LandmarkMap, Observation, TrunkDetection, TrunkDetector
+from slam.graph.loop import match_constellation
+from slam.graph.noise import NoiseModels, pose3_from_matrix, slope_angle
+from slam.types import ImuSample, OdomSample, TreeRecord
+from treeslam.geometry import interpolate_poses, invert_se3, se3_from_quat, transform_points
+
+log = logging.getLogger(__name__)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad) of a 3x3 rotation."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+class OdometryBuffer:
+    """Wheel-odometry poses, interpolated at keyframe stamps."""
+
+    def __init__(self, max_gap_s: float = 0.5):
+        self.max_gap_s = max_gap_s
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self.last: OdomSample | None = None
+
+    def add(self, sample: OdomSample) -> bool:
+        pose = se3_from_quat(sample.position, sample.orientation_xyzw)
+        if not np.all(np.isfinite(pose)) or (self._stamps and sample.stamp <= self._stamps[-1]):
+            return False
+        self._stamps.append(float(sample.stamp))
+        self._poses.append(pose)
+        self.last = sample
+        return True
+
+    def relative(self, t0: float, t1: float) -> tuple[np.ndarray | None, str]:
+        """``T_base(t0)_base(t1)`` from the odometry, or None and why (``no_odom``, ``odom_gap``)."""
+        if len(self._stamps) < 2:
+            return None, "no_odom"
+        stamps = np.asarray(self._stamps)
+        if t0 < stamps[0] - self.max_gap_s or t1 > stamps[-1] + self.max_gap_s:
+            return None, "no_odom"
+        inside = stamps[(stamps > t0) & (stamps < t1)]
+        edges = np.r_[t0, inside, t1]
+        if np.max(np.diff(edges)) > self.max_gap_s:
+            return None, "odom_gap"
+        poses = interpolate_poses(stamps, np.stack(self._poses), np.array([t0, t1]))
+        return invert_se3(poses[0]) @ poses[1], ""
+
+    def drop_before(self, t: float) -> None:
+        keep = int(np.searchsorted(self._stamps, t - 1.0))
+        if keep > 0:
+            del self._stamps[:keep], self._poses[:keep]
+
+
+def _default_detector(config: Any) -> TrunkDetector | None:
+    """The DBH library's trunk detector wrapped to ``TrunkDetection``s, when ``dbh`` provides one."""
+    try:
+        from slam.graph.detect import make_dbh_detector
+    except ImportError:
+        return None
+    return make_dbh_detector(config)
+
+
+class GraphBackend:
+    """ISAM2 pose graph with IMU, wheel odometry, ICP factors, trunk landmarks and tree loop closures."""
+
+    def __init__(self, config: Any = None, extrinsics: Any = None, trunk_detector: TrunkDetector | None = None,
+                 seed: int = 0):
+        graph_config = config if isinstance(config, GraphConfig) else (config.slam.graph if config is not None else GraphConfig())
+        self.config: GraphConfig = graph_config
+        self.noise = NoiseModels(graph_config)
+        T_base_imu = np.asarray(extrinsics.T_base_imu, float) if extrinsics is not None else np.eye(4)
+        self.imu = ImuBuffer(self.noise.imu_params(T_base_imu), graph_config.imu.max_gap_s)
+        self.odom = OdometryBuffer()
+        if trunk_detector is None and graph_config.use_landmarks and config is not None and not isinstance(config, GraphConfig):
+            trunk_detector = _default_detector(config)
+        self.detector = trunk_detector
+        self.landmarks = LandmarkMap(graph_config.landmark)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(graph_config.isam2.relinearize_threshold)
+        params.relinearizeSkip = graph_config.isam2.relinearize_skip
+        self.isam = gtsam.ISAM2(params)
+        self.estimate = gtsam.Values()
+        self._rng = np.random.default_rng(seed)
+        # keyframes
+        self._kf_stamps: list[float] = []
+        self._kf_front: list[np.ndarray] = []  # front-end pose at each keyframe
+        self._kf_opt = np.zeros((0, 4, 4))  # optimised keyframe poses
+        # every frame: its keyframe and its front-end pose relative to it
+        self._frame_stamps: list[float] = []
+        self._frame_kf: list[int] = []
+        self._frame_rel: list[np.ndarray] = []
+        self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=graph_config.landmark.submap_frames)
+        self.skipped: Counter = Counter()
+        self.counters: Counter = Counter()
+        self.update_seconds: list[float] = []
+        self._imu_inconsistent_run = 0
+        self._imu_disabled_reason = ""
+        self._last_loop_kf = -10**9
+        self._roll_pitch_anchored = False
+
+    # --- sensor input ---------------------------------------------------------------------------
+    def add_imu(self, sample: ImuSample) -> None:
+        if not self.imu.add(sample):
+            self.counters["imu_samples_rejected"] += 1
+
+    def add_odom(self, sample: OdomSample) -> None:
+        if not self.odom.add(sample):
+            self.counters["odom_samples_rejected"] += 1
+
+    # --- frames ---------------------------------------------------------------------------------
+    def add_frame(self, frame: Frame) -> FrameResult:
+        """Place one front-end frame: a new keyframe (graph update) or a pose relative to the last one."""
+        T_front = np.asarray(frame.T_world_base, float)
+        stamp = float(frame.stamp)
+        if not np.all(np.isfinite(T_front)) or (self._frame_stamps and stamp <= self._frame_stamps[-1]):
+            self.counters["frames_rejected"] += 1
+            pose = self._frame_pose(len(self._frame_stamps) - 1) if self._frame_stamps else np.eye(4)
+            return FrameResult(T_world_base=pose, is_keyframe=False)
+        cloud = getattr(frame, "detection_cloud_base", None)
+        self._recent.append((T_front, np.asarray(frame.cloud_base if cloud is None else cloud, float)))
+        trees_changed: list[TreeRecord] = []
+        is_keyframe = self._is_keyframe(stamp, T_front)
+        if is_keyframe:
+            trees_changed = self._add_keyframe(frame, T_front, stamp)
+        k = len(self._kf_stamps) - 1
+        self._frame_stamps.append(stamp)
+        self._frame_kf.append(k)
+        self._frame_rel.append(invert_se3(self._kf_front[k]) @ T_front)
+        self.counters["frames"] += 1
+        return FrameResult(T_world_base=self._frame_pose(len(self._frame_stamps) - 1), is_keyframe=is_keyframe,
+                           trees_changed=trees_changed)
+
+    def _frame_pose(self, i: int) -> np.ndarray:
+        return self._kf_opt[self._frame_kf[i]] @ self._frame_rel[i]
+
+    def _is_keyframe(self, stamp: float, T_front: np.ndarray) -> bool:
+        if not self._kf_stamps:
+            return True
+        policy = self.config.keyframe
+        rel = invert_se3(self._kf_front[-1]) @ T_front
+        return (np.linalg.norm(rel[:3, 3]) >= policy.distance_m
+                or rotation_angle(rel[:3, :3]) >= np.radians(policy.angle_deg)
+                or stamp - self._kf_stamps[-1] >= policy.max_interval_s)
+
+    def _skip(self, kind: str, reason: str) -> None:
+        self.skipped[f"{kind}:{reason}"] += 1
+
+    def _add_keyframe(self, frame: Frame, T_front: np.ndarray, stamp: float) -> list[TreeRecord]:
+        cfg = self.config
+        k = len(self._kf_stamps)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        use_imu = cfg.use_imu and not self._imu_disabled_reason
+        if k == 0:
+            guess = T_front
+            sigmas = np.r_[0.1, 0.1, 1e-3, 1e-3, 1e-3, 1e-3] if cfg.use_imu else np.full(6, 1e-3)
+            graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(guess), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+            values.insert(X(0), pose3_from_matrix(guess))
+            if cfg.use_imu:
+                v0 = np.zeros(3)
+                if self.odom.last is not None:
+                    v0 = guess[:3, :3] @ np.asarray(self.odom.last.linear_velocity, float)
+                graph.add(gtsam.PriorFactorVector(V(0), v0, self.noise.prior_velocity()))
+                graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), self.noise.prior_bias()))
+                values.insert(V(0), v0)
+                values.insert(B(0), gtsam.imuBias.ConstantBias())
+            self.imu.integrate(stamp - 1e9, stamp, gtsam.imuBias.ConstantBias())  # drop what came before
+        else:
+            guess = self._add_motion_factors(frame, T_front, stamp, k, graph, values, use_imu)
+        self._kf_stamps.append(stamp)
+        self._kf_front.append(T_front)
+        self._kf_opt = np.concatenate([self._kf_opt, guess[None]])
+        self.odom.drop_before(stamp)
+        changed_ids: set[int] = set()
+        loop_closed = False
+        if cfg.use_landmarks:
+            changed_ids, loop_closed = self._landmark_factors(k, guess, stamp, graph, values)
+        started = time.perf_counter()
+        self.isam.update(graph, values)
+        for _ in range(cfg.isam2.extra_iterations + (3 if loop_closed else 0)):
+            self.isam.update()
+        self.estimate = self.isam.calculateEstimate()
+        self.update_seconds.append(time.perf_counter() - started)
+        self._refresh()
+        if cfg.use_landmarks:
+            changed_ids |= self._merge_duplicates(k)
+        self.counters["keyframes"] += 1
+        return [self._tree_record(self.landmarks.landmarks[i]) for i in sorted(changed_ids)
+                if i in self.landmarks.landmarks and self.landmarks.landmarks[i].confirmed
+                and self.landmarks.landmarks[i].merged_into is None]
+
+    def _add_motion_factors(self, frame: Frame, T_front: np.ndarray, stamp: float, k: int,
+                            graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, use_imu: bool) -> np.ndarray:
+        """ICP, wheel and IMU factors from keyframe k-1 to k; returns the initial guess of X(k)."""
+        cfg = self.config
+        prev = k - 1
+        t0 = self._kf_stamps[prev]
+        dt = stamp - t0
+        T_prev = self._kf_opt[prev]
+        rel_front = invert_se3(self._kf_front[prev]) @ T_front
+        constrained = 0
+        guess = T_prev @ rel_front
+        if not cfg.use_icp:
+            self._skip("icp", "disabled")
+        elif frame.information is None or frame.status != "ok":
+            self._skip("icp", frame.reason or "registration_failed")
+        else:
+            graph.add(between_pose_factor(X(prev), X(k), rel_front, self.noise.icp_between(frame.information)))
+            constrained += 1
+        rel_odom, why = self.odom.relative(t0, stamp)
+        if not cfg.use_wheel:
+            self._skip("wheel", "disabled")
+        elif rel_odom is None:
+            self._skip("wheel", why)
+        else:
+            graph.add(between_pose_factor(X(prev), X(k), rel_odom, self.noise.wheel_between(rel_odom, slope_angle(T_prev))))
+            constrained += 1
+            if not cfg.use_icp:
+                guess = T_prev @ rel_odom
+        if cfg.use_imu:
+            velocity_guess = (guess[:3, 3] - T_prev[:3, 3]) / max(dt, 1e-3)
+            bias_prev = self.estimate.atConstantBias(B(prev)) if self.estimate.exists(B(prev)) else gtsam.imuBias.ConstantBias()
+            added = False
+            if not use_imu:
+                self.imu.integrate(t0, stamp, bias_prev)
+                self._skip("imu", self._imu_disabled_reason)
+            else:
+                pre = self.imu.integrate(t0, stamp, bias_prev)
+                if pre.measurements is None:
+                    self._skip("imu", pre.reason)
+                else:
+                    v_prev = self.estimate.atVector(V(prev)) if self.estimate.exists(V(prev)) else velocity_guess
+                    pose_pred, v_pred = predict(pre.measurements, T_prev, v_prev, bias_prev)
+                    if self._imu_consistent(pose_pred, guess, dt):
+                        graph.add(imu_factor(X(prev), V(prev), X(k), V(k), B(prev), B(k), pre.measurements))
+                        velocity_guess = v_pred
+                        constrained += 1
+                        added = True
+                    else:
+                        self._skip("imu", "inconsistent_with_lidar_and_wheels")
+            if added:
+                self.counters["imu_factors"] += 1
+            elif not self.counters["imu_factors"] and not self._roll_pitch_anchored:
+                # the first pose's roll and pitch were left to the IMU's gravity: with no IMU factor yet, pin them
+                graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(self._kf_front[0]), self.noise.prior_pose()))
+                self._roll_pitch_anchored = True
+            if not added:
+                graph.add(gtsam.BetweenFactorVector(V(prev), V(k), np.zeros(3), self.noise.velocity_between(dt)))
+                graph.add(gtsam.BetweenFactorConstantBias(B(prev), B(k), gtsam.imuBias.ConstantBias(), self.noise.bias_between(dt)))
+            values.insert(V(k), np.asarray(velocity_guess, float))
+            values.insert(B(k), bias_prev)
+        else:
+            self._skip("imu", "disabled")
+        if constrained == 0:
+            self._skip("step", "unconstrained_fallback_link")
+            graph.add(between_pose_factor(X(prev), X(k), rel_front, self.noise.fallback_between()))
+        values.insert(X(k), pose3_from_matrix(guess))
+        return guess
+
+    def _imu_consistent(self, pose_pred: np.ndarray, guess: np.ndarray, dt: float) -> bool:
+        """IMU prediction against the lidar/wheel guess; a run of misfits disables the IMU (wrong extrinsic, bad driver)."""
+        err_t = np.linalg.norm(pose_pred[:3, 3] - guess[:3, 3])
+        err_r = rotation_angle(pose_pred[:3, :3].T @ guess[:3, :3])
+        ok = err_t <= 0.5 + 0.2 * dt and err_r <= np.radians(10.0)
+        self._imu_inconsistent_run = 0 if ok else self._imu_inconsistent_run + 1
+        if self._imu_inconsistent_run >= 5:
+            self._imu_disabled_reason = "disabled_after_5_inconsistent_intervals"
+            log.warning("IMU disagrees with lidar and wheels on 5 keyframe intervals in a row "
+                        "(wrong extrinsic or bad IMU?); IMU factors are no longer added")
+        return ok
+
+    # --- landmarks ------------------------------------------------------------------------------
+    def _local_cloud(self, T_front: np.ndarray) -> np.ndarray:
+        """The last few frames' clouds in the current keyframe's base frame (front-end relative poses)."""
+        T_inv = invert_se3(T_front)
+        parts = [transform_points(T_inv @ T, cloud) for T, cloud in self._recent if len(cloud)]
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+    def _detect(self, T_front: np.ndarray, stamp: float) -> list[TrunkDetection]:
+        if self.detector is None:
+            self._skip("landmarks", "no_trunk_detector")
+            return []
+        cloud = self._local_cloud(T_front)
+        if len(cloud) == 0:
+            self._skip("landmarks", "empty_cloud")
+            return []
+        detections = self.detector(cloud, stamp)
+        max_range = self.config.landmark.max_range_m
+        return [d for d in detections if np.linalg.norm(np.asarray(d.point_base)[:2]) <= max_range
+                and np.all(np.isfinite(d.point_base)) and np.isfinite(d.radius) and d.radius > 0]
+
+    def _landmark_factors(self, k: int, guess: np.ndarray, stamp: float,
+                          graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[set[int], bool]:
+        """Detect, associate, create/confirm landmarks and add their factors; then try a loop closure."""
+        cfg = self.config
+        lmap = self.landmarks
+        detections = self._detect(self._kf_front[k], stamp)
+        changed: set[int] = set()
+        if len(detections) < 3:
+            self._skip("landmarks", "fewer_than_3_trunks")
+        if detections:
+            points = np.array([np.asarray(d.point_base, float) for d in detections])
+            radii = np.array([float(d.radius) for d in detections])
+            R2 = guess[:2, :2]
+            cov_base = np.stack([self.noise.landmark_covariance(d.covariance_xy) for d in detections])
+            cov_world = np.einsum("ij,djk,lk->dil", R2, cov_base, R2)
+            world = transform_points(guess, points)
+            heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
+            ids = lmap.associate(world[:, :2], cov_world, radii, guess[:2, 3], cfg.landmark.sigma_xy_m)
+            for i in range(len(detections)):
+                lm = lmap.landmarks[ids[i]] if ids[i] >= 0 else lmap.new_landmark(world[i, :2])
+                obs = Observation(k, points[i], cov_world[i], radii[i], stamp, world[i, 2] - heights[i])
+                lm.observations.append(obs)
+                changed.add(lm.landmark_id)
+                if lm.in_graph:
+                    graph.add(trunk_factor(X(k), L(lm.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+                elif len(lm.observations) >= cfg.landmark.confirm_after:
+                    self._confirm(lm, graph, values)
+                else:
+                    lm.xy = self._observed_xy(lm)
+        lmap.prune(k)
+        loop_closed = False
+        if cfg.use_loop_closure:
+            loop_closed = self._try_loop_closure(k, guess, graph, values)
+        self.counters["landmarks_confirmed"] = len(lmap.confirmed())
+        return changed, loop_closed
+
+    def _observed_xy(self, lm: Landmark) -> np.ndarray:
+        """World-plane position of a landmark from its observations and the current keyframe poses."""
+        poses = self._kf_opt[[o.keyframe for o in lm.observations]]
+        points = np.array([o.point_base for o in lm.observations])
+        return np.mean(np.einsum("nij,nj->ni", poses[:, :3, :3], points) + poses[:, :3, 3], axis=0)[:2]
+
+    def _confirm(self, lm: Landmark, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        """A tentative landmark seen often enough enters the graph with all its observations."""
+        lm.xy = self._observed_xy(lm)
+        lm.confirmed = lm.in_graph = True
+        values.insert(L(lm.landmark_id), lm.xy.copy())
+        for obs in lm.observations:
+            graph.add(trunk_factor(X(obs.keyframe), L(lm.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+
+    def _merge(self, keep: Landmark, merged: Landmark, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        """``merged`` is the same trunk as ``keep``: tie them in the graph; later sightings go to ``keep``."""
+        if merged.in_graph:
+            noise = self.noise.robust(gtsam.noiseModel.Isotropic.Sigma(2, self.config.landmark.sigma_xy_m))
+            graph.add(landmark_merge_factor(L(keep.landmark_id), L(merged.landmark_id), noise))
+        elif keep.in_graph:
+            for obs in merged.observations:
+                graph.add(trunk_factor(X(obs.keyframe), L(keep.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+        merged.merged_into = keep.landmark_id
+        keep.observations = sorted(keep.observations + merged.observations, key=lambda o: o.keyframe)
+        self.landmarks.merged += 1
+
+    def _merge_duplicates(self, k: int) -> set[int]:
+        pairs = self.landmarks.duplicate_pairs(self._kf_opt[k][:2, 3])
+        if not pairs:
+            return set()
+        graph = gtsam.NonlinearFactorGraph()
+        for keep, merged in pairs:
+            self._merge(self.landmarks.landmarks[keep], self.landmarks.landmarks[merged], graph, gtsam.Values())
+        self.isam.update(graph, gtsam.Values())
+        self.estimate = self.isam.calculateEstimate()
+        self._refresh()
+        self.counters["landmarks_merged_duplicates"] += len(pairs)
+        return {keep for keep, _ in pairs}
+
+    def _try_loop_closure(self, k: int, guess: np.ndarray, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
+        """Match recently created landmarks against old ones near the vehicle; merge the verified pairs."""
+        loop = self.config.loop
+        lmap = self.landmarks
+        robot = guess[:2, 3]
+        gap = loop.min_keyframe_gap
+        old = [lm for lm in lmap.confirmed() if lm.last_keyframe < k - gap and np.linalg.norm(lm.xy - robot) < loop.search_radius_m]
+        if len(old) < loop.min_inliers:
+            return False
+        current = [lm for lm in lmap.active() if lm.first_keyframe > k - gap and lm.last_keyframe >= k - 2
+                   and not any(o.keyframe < k - gap for o in lm.observations)]
+        if len(current) < loop.min_inliers:
+            self._skip("loop", "fewer_new_trunks_than_min_inliers")
+            return False
+        self.counters["loop_attempts"] += 1
+        attempt = match_constellation(np.array([lm.xy for lm in current]), np.array([lm.radius for lm in current]),
+                                      np.array([lm.xy for lm in old]), np.array([lm.radius for lm in old]),
+                                      loop, self.config.landmark.radius_tolerance_m, self._rng, anchor_xy=robot)
+        if attempt.match is None:
+            self.counters[f"loop_rejected_{attempt.reason}"] += 1
+            return False
+        for c, o in attempt.match.pairs:
+            self._merge(old[o], current[c], graph, values)
+        self.counters["loop_closures"] += 1
+        self.counters["loop_landmarks_reassociated"] += len(attempt.match.pairs)
+        self._last_loop_kf = k
+        log.info("loop closure at keyframe %d: %d trunks re-associated, rms %.3f m",
+                 k, len(attempt.match.pairs), attempt.match.rms_m)
+        return True
+
+    # --- results --------------------------------------------------------------------------------
+    def _refresh(self) -> None:
+        """Copy the ISAM2 estimate into numpy: keyframe poses and landmark positions."""
+        rows = gtsam.utilities.extractPose3(self.estimate)
+        poses = np.zeros((len(rows), 4, 4))
+        poses[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        poses[:, :3, 3] = rows[:, 9:12]
+        poses[:, 3, 3] = 1.0
+        self._kf_opt = poses
+        for lm in self.landmarks.landmarks.values():
+            if lm.in_graph:
+                lm.xy = np.asarray(self.estimate.atPoint2(L(lm.landmark_id)))
+            elif lm.merged_into is None:
+                lm.xy = self._observed_xy(lm)
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps (N,) and optimised poses (N,4,4) of every frame."""
+        if not self._frame_stamps:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        poses = np.einsum("nij,njk->nik", self._kf_opt[np.asarray(self._frame_kf)], np.stack(self._frame_rel))
+        return np.asarray(self._frame_stamps), poses
+
+    def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps (K,) and optimised poses (K,4,4) of the keyframes."""
+        return np.asarray(self._kf_stamps), self._kf_opt.copy()
+
+    def _tree_record(self, lm: Landmark) -> TreeRecord:
+        sigma = lm.radius_sigma
+        return TreeRecord(tree_id=lm.landmark_id, x=float(lm.xy[0]), y=float(lm.xy[1]), z_ground=lm.z_ground,
+                          dbh_m=2.0 * lm.radius, dbh_sigma_m=2.0 * sigma if np.isfinite(sigma) else float("nan"),
+                          status="ok", n_observations=len(lm.observations), updated_at=float(lm.observations[-1].stamp))
+
+    def trees(self) -> list[TreeRecord]:
+        """One record per confirmed landmark (id = landmark id, stable)."""
+        return [self._tree_record(lm) for lm in sorted(self.landmarks.confirmed(), key=lambda lm: lm.landmark_id)]
+
+    def skipped_factors(self) -> dict[str, int]:
+        """``"kind:reason" -> count`` of every factor that was not added."""
+        return dict(self.skipped)
+
+    def stats(self) -> dict[str, int | float]:
+        out: dict[str, int | float] = dict(self.counters)
+        out["landmarks_tentative"] = sum(1 for lm in self.landmarks.active() if not lm.confirmed)
+        out["landmarks_pruned"] = self.landmarks.pruned
+        out["landmarks_merged"] = self.landmarks.merged
+        out.setdefault("loop_closures", 0)
+        for key, n in self.skipped.items():
+            out["skipped_factor_" + key.replace(":", "_")] = n
+        if self.update_seconds:
+            out["isam2_update_ms_median"] = 1e3 * float(np.median(self.update_seconds))
+            out["isam2_update_ms_p99"] = 1e3 * float(np.percentile(self.update_seconds, 99))
+        return out

@@ -1,0 +1,158 @@
+"""Config section ``slam.graph``: keyframes, noise models, data association, loop closure, ISAM2.
+
+Every noise model of the back end is built from these values in
+``slam.graph.noise``; nothing else in the package holds a sigma.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from treeslam.config_base import StrictModel
+
+
+class KeyframeConfig(StrictModel):
+    """When a frame becomes a keyframe (a graph state)."""
+
+    distance_m: float = Field(1.0, gt=0)
+    """Travelled distance since the last keyframe that makes a new one, metres."""
+    angle_deg: float = Field(15.0, gt=0, le=180)
+    """Rotation since the last keyframe that makes a new one, degrees."""
+    max_interval_s: float = Field(5.0, gt=0)
+    """Longest time between keyframes even when the vehicle stands still, seconds."""
+
+
+class ImuNoiseConfig(StrictModel):
+    """Continuous-time IMU noise (defaults: a MEMS IMU like the Husky's UM7 / Xsens MTi-30)."""
+
+    accel_noise_density: float = Field(0.02, gt=0)
+    """Accelerometer white noise, m/s^2/sqrt(Hz)."""
+    gyro_noise_density: float = Field(0.002, gt=0)
+    """Gyroscope white noise, rad/s/sqrt(Hz)."""
+    accel_bias_random_walk: float = Field(1e-3, gt=0)
+    """Accelerometer bias random walk, m/s^3/sqrt(Hz)."""
+    gyro_bias_random_walk: float = Field(1e-4, gt=0)
+    """Gyroscope bias random walk, rad/s^2/sqrt(Hz)."""
+    integration_sigma: float = Field(1e-4, gt=0)
+    """Position integration uncertainty of the preintegration, m/sqrt(Hz)."""
+    gravity: float = Field(9.81, gt=9.7, le=9.9)
+    """Magnitude of gravity, m/s^2 (world z up)."""
+    max_gap_s: float = Field(0.1, gt=0)
+    """A gap between IMU samples longer than this makes the IMU factor of that interval skipped, seconds."""
+    initial_bias_accel_sigma: float = Field(0.1, gt=0)
+    """Prior sigma of the first accelerometer bias, m/s^2."""
+    initial_bias_gyro_sigma: float = Field(0.01, gt=0)
+    """Prior sigma of the first gyroscope bias, rad/s."""
+    initial_velocity_sigma: float = Field(0.5, gt=0)
+    """Prior sigma of the first velocity, m/s."""
+
+
+class WheelNoiseConfig(StrictModel):
+    """Skid-steer wheel odometry: tight forward and in yaw, loose sideways and vertically; slip grows with slope."""
+
+    forward_sigma_per_m: float = Field(0.02, gt=0)
+    """Forward translation sigma per metre travelled (fraction, m/m)."""
+    lateral_sigma_per_m: float = Field(0.10, gt=0)
+    """Lateral translation sigma per metre travelled (m/m): skid steer slides sideways."""
+    vertical_sigma_per_m: float = Field(0.20, gt=0)
+    """Vertical translation sigma per metre travelled (m/m): wheels know nothing of terrain height."""
+    yaw_sigma_per_rad: float = Field(0.05, gt=0)
+    """Yaw sigma per radian turned (rad/rad)."""
+    yaw_sigma_per_m: float = Field(0.01, gt=0)
+    """Yaw sigma per metre travelled (rad/m)."""
+    roll_pitch_sigma_per_m: float = Field(0.10, gt=0)
+    """Roll and pitch sigma per metre travelled (rad/m): planar odometry does not see them."""
+    floor_sigma_m: float = Field(0.005, gt=0)
+    """Smallest translation sigma, metres (keeps a standing vehicle's factor well conditioned)."""
+    floor_sigma_rad: float = Field(0.002, gt=0)
+    """Smallest rotation sigma, radians."""
+    slope_slip_gain: float = Field(3.0, ge=0)
+    """Translation sigmas grow by ``1 + gain * tan(slope)``: wheels slip on slopes (dimensionless)."""
+
+
+class LandmarkConfig(StrictModel):
+    """Trunk landmarks: measurement noise, association and life cycle."""
+
+    sigma_xy_m: float = Field(0.05, gt=0)
+    """Smallest sigma of a trunk-axis position measurement, metres (added to the detector's covariance)."""
+    max_range_m: float = Field(15.0, gt=0)
+    """Trunks further than this from the sensor are ignored, metres."""
+    gate_chi2: float = Field(9.21, gt=0)
+    """Mahalanobis gate (chi-square, 2 dof; 9.21 = 99 %) for associating a detection to a landmark."""
+    radius_tolerance_m: float = Field(0.05, gt=0)
+    """Largest radius difference between a detection and its landmark, metres."""
+    confirm_after: int = Field(3, ge=1)
+    """Sightings (keyframes) before a tentative landmark is confirmed and enters the graph."""
+    prune_after_keyframes: int = Field(10, ge=1)
+    """A tentative landmark not confirmed within this many keyframes is dropped."""
+    merge_distance_m: float = Field(0.15, gt=0)
+    """Confirmed landmarks whose axes are closer than this are merged, metres."""
+    submap_frames: int = Field(5, ge=1)
+    """Frames accumulated into the local cloud that trunks are detected in."""
+
+
+class LoopConfig(StrictModel):
+    """Loop closure by matching trunk constellations (RANSAC over trunk pairs, 2D rigid transform)."""
+
+    search_radius_m: float = Field(20.0, gt=0)
+    """Old landmarks within this distance of the current position are candidates, metres."""
+    min_keyframe_gap: int = Field(30, ge=1)
+    """Only landmarks last seen at least this many keyframes ago count as 'old'."""
+    min_inliers: int = Field(5, ge=3)
+    """Inlier trunk pairs a closure needs."""
+    inlier_tolerance_m: float = Field(0.25, gt=0)
+    """A trunk is an inlier when the aligned positions are closer than this, metres."""
+    max_rms_m: float = Field(0.15, gt=0)
+    """Largest RMS position residual of the inliers of an accepted closure, metres."""
+    ambiguity_ratio: float = Field(1.5, gt=1)
+    """The best hypothesis must beat the best distinct one by this factor in inliers (regular plantations)."""
+    ransac_iterations: int = Field(300, ge=10)
+    """Trunk-pair hypotheses drawn per attempt."""
+    max_correction_m: float = Field(10.0, gt=0)
+    """Largest drift a closure may correct, metres (a larger shift is rejected as implausible)."""
+
+
+class Isam2Config(StrictModel):
+    """ISAM2 solver parameters."""
+
+    relinearize_threshold: float = Field(0.05, gt=0)
+    """Relinearise a variable when its delta exceeds this (tangent-space units)."""
+    relinearize_skip: int = Field(1, ge=1)
+    """Check for relinearisation every this many updates."""
+    extra_iterations: int = Field(1, ge=0)
+    """Extra ISAM2 updates without new factors after a loop closure."""
+
+
+class GraphConfig(StrictModel):
+    """The GTSAM/ISAM2 back end: which factors, their noise and the landmark machinery."""
+
+    use_icp: bool = True
+    """Add the front end's scan-to-map registration as between factors."""
+    use_wheel: bool = True
+    """Add wheel-odometry between factors."""
+    use_imu: bool = True
+    """Add IMU preintegration (CombinedImuFactor) between keyframes."""
+    use_landmarks: bool = True
+    """Add trunk landmarks and their factors."""
+    use_loop_closure: bool = True
+    """Close loops by matching trunk constellations."""
+    icp_information_scale: float = Field(0.1, gt=0, le=1)
+    """Scale on the front end's ICP information (ICP information is known to be overconfident)."""
+    icp_min_sigma_m: float = Field(0.01, gt=0)
+    """Floor on the ICP translation sigma per keyframe step, metres."""
+    icp_min_sigma_rad: float = Field(0.002, gt=0)
+    """Floor on the ICP rotation sigma per keyframe step, radians."""
+    fallback_sigma_m: float = Field(1.0, gt=0)
+    """Sigma of the weak link used when no sensor constrains a keyframe step, metres (and radians)."""
+    robust_kernel: Literal["huber", "cauchy"] = "cauchy"
+    """Robust kernel of landmark and loop factors."""
+    robust_width: float = Field(2.0, gt=0)
+    """Kernel width in whitened units (sigmas)."""
+    keyframe: KeyframeConfig = KeyframeConfig()
+    imu: ImuNoiseConfig = ImuNoiseConfig()
+    wheel: WheelNoiseConfig = WheelNoiseConfig()
+    landmark: LandmarkConfig = LandmarkConfig()
+    loop: LoopConfig = LoopConfig()
+    isam2: Isam2Config = Isam2Config()

@@ -1,0 +1,120 @@
+"""Run the pipeline over an event stream and write a ``MapResult`` to an output folder.
+
+``write_outputs`` is the one writer of ``trajectory.tum``, ``map.ply``,
+``trees.csv``, ``config.yaml`` and ``summary.json``, used by ``treeslam map``
+and ``treeslam replay`` alike. ``map_bag`` maps a bag; a run that stops early
+(an exception or Ctrl-C) still writes what it has, marked
+``"complete": false`` in ``summary.json``, and the exception goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from slam.pipeline import MapResult, Pipeline
+from treeslam.config import dump_config
+from treeslam.progress import ProgressCallback
+from treeslam.tum import write_tum
+
+log = logging.getLogger(__name__)
+
+TREES_CSV_COLUMNS = ("tree_id", "x", "y", "z_ground", "dbh_m", "dbh_sigma_m", "status", "n_observations", "updated_at")
+
+
+def write_ply(path: str | Path, points: np.ndarray) -> None:
+    """Binary little-endian PLY with float32 x, y, z."""
+    points = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(points.astype("<f4").tobytes())
+
+
+def read_ply_points(path: str | Path) -> np.ndarray:
+    """Points (N,3) float32 of a PLY written by ``write_ply`` (or any PLY open3d reads)."""
+    import open3d as o3d
+
+    return np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
+
+
+def write_trees_csv(path: str | Path, trees) -> None:
+    """Trees as CSV: the DBH library's writer when it has one, else the ``TreeRecord`` columns."""
+    try:
+        from dbh.io import write_trees_csv as dbh_write  # type: ignore[import-not-found]
+    except ImportError:
+        dbh_write = None
+    if dbh_write is not None:
+        dbh_write(path, trees)
+        return
+    with open(path, "w") as f:
+        f.write(",".join(TREES_CSV_COLUMNS) + "\n")
+        for t in trees:
+            f.write(f"{t.tree_id},{t.x:.4f},{t.y:.4f},{t.z_ground:.4f},{t.dbh_m:.4f},{t.dbh_sigma_m:.4f},{t.status},{t.n_observations},{t.updated_at:.6f}\n")
+
+
+def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None = None) -> None:
+    """Write trajectory.tum, map.ply, trees.csv, config.yaml and summary.json into ``out`` (which exists)."""
+    out = Path(out)
+    write_tum(out / "trajectory.tum", result.stamps, result.poses)
+    write_ply(out / "map.ply", result.map_points)
+    write_trees_csv(out / "trees.csv", result.trees)
+    dump_config(config, out)
+    summary = {"complete": bool(result.complete), "mode": config.slam.mode, **{k: v for k, v in result.stats.items()}}
+    if extra:
+        summary.update(extra)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def run_events(pipeline: Pipeline, events: Iterable[tuple[str, float, object]], total_scans: int = 0, on_progress: ProgressCallback | None = None) -> dict:
+    """Feed ``(kind, t, msg)`` events to the pipeline; returns timing figures (s) of the scan handling."""
+    scan_times: list[float] = []
+    done = 0
+    for kind, t, msg in events:
+        if kind == "scan":
+            t0 = time.perf_counter()
+            pipeline.handle_scan(t, msg)
+            scan_times.append(time.perf_counter() - t0)
+            done += 1
+            if on_progress is not None:
+                on_progress(done, total_scans)
+        elif kind == "imu":
+            pipeline.handle_imu(t, msg)
+        elif kind == "odom":
+            pipeline.handle_odom(t, msg)
+    arr = np.asarray(scan_times) if scan_times else np.zeros(1)
+    return {"scan_time_median_s": float(np.median(arr)), "scan_time_p99_s": float(np.percentile(arr, 99)), "scan_time_total_s": float(arr.sum())}
+
+
+def map_bag(bag_path: str | Path, out: str | Path, config, on_progress: ProgressCallback | None = None, estimate_trees: bool = True) -> MapResult:
+    """Map a bag into ``out`` (an existing, prepared folder); partial runs still write, marked incomplete."""
+    from slam.bag import BagStats, bag_extrinsics, bag_info, read_events
+
+    info = bag_info(bag_path, config.sensors)
+    pipeline = Pipeline(config, bag_extrinsics(info, config.sensors))
+    bag_stats = BagStats()
+    timing: dict = {}
+    complete = False
+    started = time.perf_counter()
+    try:
+        timing = run_events(pipeline, read_events(bag_path, config.sensors, bag_stats), info.counts.get("scan", 0), on_progress)
+        complete = True
+    finally:
+        wall = time.perf_counter() - started
+        extra = {"bag": str(bag_path), "wall_time_s": wall, **bag_stats.as_dict(), **timing}
+        scans = pipeline.stats().get("scans", 0)
+        extra["rate_hz"] = scans / wall if wall > 0 else 0.0
+        if not complete:
+            log.warning("mapping stopped early after %d scans: writing a partial result", scans)
+        result = pipeline.finish(complete=complete, estimate_trees=estimate_trees)
+        write_outputs(result, out, config, extra)
+    result.stats.update(extra)
+    return result

@@ -1,0 +1,159 @@
+"""Motion prior: IMU gyro + wheel-odometry speed, integrated between two times.
+
+A complementary integration, not an EKF: the rotation comes from the IMU gyro
+(rotated into the base frame), the translation from the wheel-odometry body
+velocity carried along that rotation. Each source falls back on its own:
+without IMU the rotation rate comes from the odometry twist, without odometry
+the body velocity comes from the constant-velocity model (the last scan-to-scan
+motion the front end estimated), and without both the whole motion is
+constant velocity. The result serves twice: the ICP initial guess between two
+scans, and the per-point motion inside one sweep for deskewing.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slam.types import ImuSample, OdomSample
+
+#: Integration step (s) when no sensor stamps fall inside an interval.
+MIN_STEP_S = 0.005
+#: Samples older than this (s) behind the newest one are forgotten.
+BUFFER_SECONDS = 5.0
+
+
+def _so3_exp(rotvecs: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(rotvecs).as_matrix()
+
+
+class _Series:
+    """A short time series of 3-vectors with linear interpolation; bounded by ``BUFFER_SECONDS``."""
+
+    def __init__(self) -> None:
+        self.t: deque[float] = deque()
+        self.v: deque[np.ndarray] = deque()
+
+    def add(self, t: float, value: np.ndarray) -> None:
+        if self.t and t <= self.t[-1]:
+            return
+        self.t.append(t)
+        self.v.append(np.asarray(value, float))
+        while self.t and self.t[0] < t - BUFFER_SECONDS:
+            self.t.popleft()
+            self.v.popleft()
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def covers(self, t0: float, t1: float, slack: float) -> bool:
+        return len(self.t) >= 1 and self.t[0] <= t0 + slack and self.t[-1] >= t1 - slack
+
+    def stamps_between(self, t0: float, t1: float) -> np.ndarray:
+        t = np.fromiter(self.t, float, len(self.t))
+        return t[(t > t0) & (t < t1)]
+
+    def at(self, query: np.ndarray) -> np.ndarray:
+        t = np.fromiter(self.t, float, len(self.t))
+        v = np.asarray(self.v)
+        return np.column_stack([np.interp(query, t, v[:, i]) for i in range(3)])
+
+
+class MotionPrior:
+    """Integrates base-frame angular and linear velocity from IMU, odometry or constant velocity.
+
+    ``R_base_imu`` rotates gyro readings into the base frame. ``relative_poses(t_ref, times)``
+    returns the base pose at each time expressed in the base frame at ``t_ref``.
+    """
+
+    def __init__(self, R_base_imu: np.ndarray | None = None, max_gap: float = 0.1) -> None:
+        self.R_base_imu = np.eye(3) if R_base_imu is None else np.asarray(R_base_imu, float)
+        self.max_gap = max_gap
+        """A source must cover the interval to within this many seconds to be used."""
+        self.gyro = _Series()
+        self.odom_velocity = _Series()
+        self.odom_rate = _Series()
+        self.cv_linear = np.zeros(3)
+        """Constant-velocity model: body linear velocity (m/s) from the last scan-to-scan motion."""
+        self.cv_angular = np.zeros(3)
+        """Constant-velocity model: body angular velocity (rad/s)."""
+        self.last_sources = ("cv", "cv")
+
+    def add_imu(self, sample: ImuSample) -> None:
+        self.gyro.add(sample.stamp, self.R_base_imu @ sample.angular_velocity)
+
+    def add_odom(self, sample: OdomSample) -> None:
+        self.odom_velocity.add(sample.stamp, sample.linear_velocity)
+        self.odom_rate.add(sample.stamp, sample.angular_velocity)
+
+    def set_constant_velocity(self, T_prev_curr: np.ndarray, dt: float) -> None:
+        """Update the constant-velocity model from the motion between two consecutive scans."""
+        if dt <= 0:
+            return
+        self.cv_linear = T_prev_curr[:3, 3] / dt
+        self.cv_angular = Rotation.from_matrix(T_prev_curr[:3, :3]).as_rotvec() / dt
+
+    def _rates(self, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Angular (rad/s) and linear (m/s) body velocities at the grid midpoints, with their sources."""
+        t0, t1 = grid[0], grid[-1]
+        mid = 0.5 * (grid[:-1] + grid[1:])
+        if self.gyro.covers(t0, t1, self.max_gap):
+            omega, rot_src = self.gyro.at(mid), "imu"
+        elif self.odom_rate.covers(t0, t1, self.max_gap):
+            omega, rot_src = self.odom_rate.at(mid), "odom"
+        else:
+            omega, rot_src = np.tile(self.cv_angular, (len(mid), 1)), "cv"
+        if self.odom_velocity.covers(t0, t1, self.max_gap):
+            vel, lin_src = self.odom_velocity.at(mid), "odom"
+        else:
+            vel, lin_src = np.tile(self.cv_linear, (len(mid), 1)), "cv"
+        self.last_sources = (rot_src, lin_src)
+        return omega, vel
+
+    def integrate(self, t0: float, t1: float, extra: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Base poses on a time grid from ``t0`` to ``t1`` relative to the base at ``t0``: (grid (K,), poses (K,4,4)).
+
+        ``extra`` is one more time (inside the interval) that must be on the grid.
+        """
+        lo, hi = (t0, t1) if t1 >= t0 else (t1, t0)
+        inner = np.union1d(self.gyro.stamps_between(lo, hi), self.odom_velocity.stamps_between(lo, hi))
+        n_uniform = max(int(np.ceil((hi - lo) / MIN_STEP_S)), 1)
+        ends = [lo, hi] if extra is None else [lo, hi, extra]
+        grid = np.union1d(np.union1d(inner, np.linspace(lo, hi, n_uniform + 1)), ends)
+        omega, vel = self._rates(grid)
+        dt = np.diff(grid)
+        steps = _so3_exp(omega * dt[:, None])
+        poses = np.zeros((len(grid), 4, 4))
+        poses[:, 3, 3] = 1.0
+        R = np.eye(3)
+        p = np.zeros(3)
+        poses[0, :3, :3] = R
+        for k in range(len(dt)):  # a few dozen steps per interval, not per point
+            p = p + R @ (vel[k] * dt[k])
+            R = R @ steps[k]
+            poses[k + 1, :3, :3] = R
+            poses[k + 1, :3, 3] = p
+        if t1 < t0:  # integrated forward from t1: re-express relative to t0 (the grid's end)
+            from treeslam.geometry import invert_se3
+
+            poses = invert_se3(poses[-1]) @ poses
+        return grid, poses
+
+    def relative_motion(self, t0: float, t1: float) -> np.ndarray:
+        """``T_b0_b1``: the base at ``t1`` in the base frame at ``t0`` (the ICP initial guess's increment)."""
+        if t1 == t0:
+            return np.eye(4)
+        grid, poses = self.integrate(t0, t1)
+        return poses[-1] if t1 > t0 else poses[0]
+
+    def relative_poses(self, t_ref: float, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose grid covering ``times`` (absolute s), expressed in the base frame at ``t_ref``."""
+        lo = min(float(times.min()), t_ref)
+        hi = max(float(times.max()), t_ref)
+        grid, poses = self.integrate(lo, hi, extra=t_ref)
+        from treeslam.geometry import invert_se3
+
+        T_ref = poses[int(np.searchsorted(grid, t_ref))]
+        return grid, invert_se3(T_ref) @ poses

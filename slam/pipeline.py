@@ -1,0 +1,218 @@
+"""The transport-free mapping pipeline: typed messages in, poses, trees and a map out.
+
+It knows nothing of bags or Zenoh: the bag mapper and the Zenoh service make
+the same ``handle_imu`` / ``handle_odom`` / ``handle_scan`` calls. Per scan
+(the paper's Algorithm 1 with deskewing and IMU + odometry fusion):
+
+1. predict the pose from the previous one and the motion prior (IMU gyro + wheel speed);
+2. deskew the sweep to its stamp with the same motion prior;
+3. register the downsampled scan against the local map (small_gicp VGICP);
+4. on a rejected registration fall back to the prediction and keep the scan out of the maps;
+5. hand the frame to the back end (icp mode: kept as is; graph mode: GTSAM).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam.backend import make_backend
+from slam.deskew import deskew_scan
+from slam.frame import Extrinsics, Frame
+from slam.localmap import LocalMap, VoxelMap, voxel_downsample
+from slam.motion import MotionPrior
+from slam.registration import preprocess, register_scan
+from slam.types import ImuSample, OdomSample, Scan, TreeRecord
+from treeslam.geometry import invert_se3, se3_from_quat, transform_points
+from treeslam.progress import ProgressCallback
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """The pipeline's answer to one scan.
+
+    ``T_world_base`` (4,4) the pose at ``stamp``; ``status`` "ok", "odometry_fallback" or "skipped";
+    ``reason`` why it fell back or was skipped; ``trees_changed`` trees this scan changed (graph mode).
+    """
+
+    stamp: float
+    T_world_base: np.ndarray
+    status: str
+    reason: str = ""
+    trees_changed: list[TreeRecord] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class MapResult:
+    """A finished (or interrupted) run: per-scan stamps (N,) and poses (N,4,4), the map (M,3) float32,
+    the trees on that map, the counters, and ``complete`` (False for a partial run)."""
+
+    stamps: np.ndarray
+    poses: np.ndarray
+    map_points: np.ndarray
+    trees: list[TreeRecord]
+    stats: dict
+    complete: bool = True
+
+
+class Pipeline:
+    """Transport-free SLAM: feed it time-ordered ``handle_*`` calls, then ``finish()``."""
+
+    def __init__(self, config, extrinsics: Extrinsics | None = None) -> None:
+        self.config = config
+        self.extrinsics = extrinsics or Extrinsics.from_sensors(config.sensors)
+        slam = config.slam
+        self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3])
+        self.backend = make_backend(config, self.extrinsics)
+        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_lru_scans)
+        self.map = VoxelMap(slam.map_voxel)
+        self._keep_clouds = slam.mode != "icp"
+        self._clouds: list[tuple[float, np.ndarray]] = []  # graph mode: per-scan map clouds (base frame) to rebuild from
+        self.counters: Counter = Counter()
+        self._recent_odom: list[OdomSample] = []  # until the first scan: to place it in the odometry frame
+        self._T_prev: np.ndarray | None = None
+        self._t_prev: float | None = None
+        self._trees: list[TreeRecord] = []
+
+    # --- sensor input -----------------------------------------------------------------------------
+    def handle_imu(self, t: float, msg: ImuSample) -> None:
+        """Gyro into the motion prior; the whole sample to the back end."""
+        self.counters["imu"] += 1
+        self.motion.add_imu(msg)
+        self.backend.add_imu(msg)
+
+    def handle_odom(self, t: float, msg: OdomSample) -> None:
+        """Wheel speed into the motion prior; the whole sample to the back end."""
+        self.counters["odom"] += 1
+        if self._T_prev is None:
+            self._recent_odom = [o for o in self._recent_odom if o.stamp > msg.stamp - 2.0] + [msg]
+        self.motion.add_odom(msg)
+        self.backend.add_odom(msg)
+
+    def _skip(self, stamp: float, reason: str) -> ScanResult:
+        self.counters["skipped"] += 1
+        self.counters[f"skipped_{reason}"] += 1
+        pose = self._T_prev if self._T_prev is not None else np.eye(4)
+        return ScanResult(stamp, pose.copy(), "skipped", reason)
+
+    def _initial_pose(self, stamp: float) -> np.ndarray:
+        """The first scan's pose: the odometry pose at ``stamp`` (the map frame is the odometry frame), else the origin."""
+        if not self._recent_odom:
+            return np.eye(4)
+        before = [o for o in self._recent_odom if o.stamp <= stamp]
+        odom = before[-1] if before else self._recent_odom[0]
+        T_odom_base = se3_from_quat(odom.position, odom.orientation_xyzw)
+        self._recent_odom = []
+        return T_odom_base @ self.motion.relative_motion(odom.stamp, stamp)
+
+    def handle_scan(self, t: float, msg: Scan) -> ScanResult:
+        """Register one sweep; returns its pose and status (skipped scans leave the trajectory untouched)."""
+        slam = self.config.slam
+        self.counters["scans"] += 1
+        stamp = float(msg.stamp)
+        if self._t_prev is not None and stamp <= self._t_prev:
+            return self._skip(stamp, "out_of_order")
+        points = np.asarray(msg.points, np.float32).reshape(-1, 3)
+        times = np.asarray(msg.times, np.float32).reshape(-1)
+        if len(times) != len(points):
+            times = np.zeros(len(points), np.float32)
+        ranges = np.linalg.norm(points, axis=1)
+        keep = np.isfinite(ranges) & (ranges >= slam.min_range) & (ranges <= slam.max_range)
+        if int(keep.sum()) < slam.min_points:
+            return self._skip(stamp, "empty_scan" if len(points) == 0 else "too_few_points")
+        points, times, ranges = points[keep], times[keep], ranges[keep]
+
+        if self._T_prev is None:
+            T_prev_curr = np.eye(4)
+            T_pred = self._initial_pose(stamp)
+        else:
+            T_prev_curr = self.motion.relative_motion(self._t_prev, stamp)
+            T_pred = self._T_prev @ T_prev_curr
+        if slam.deskew:
+            cloud_base = deskew_scan(points, times, stamp, self.motion, self.extrinsics.T_base_lidar)
+        else:
+            cloud_base = transform_points(self.extrinsics.T_base_lidar, points.astype(np.float64)).astype(np.float32)
+        source = preprocess(cloud_base, slam.registration_voxel)
+
+        status, reason, information = "ok", "", None
+        if len(self.local_map) == 0:
+            T = T_pred
+        else:
+            reg = register_scan(self.local_map, source, T_pred, slam)
+            T, information = reg.T_world_base, reg.information
+            if not reg.ok:
+                status, reason = "odometry_fallback", reg.reason
+                self.counters["fallbacks"] += 1
+                self.counters[f"fallback_{reg.reason}"] += 1
+        if status == "ok":
+            self.counters["registered"] += 1
+            self.local_map.insert(source, T)
+            if self.counters["registered"] % slam.map_update_every == 0:
+                near = cloud_base[ranges <= slam.map_max_range]
+                if self._keep_clouds:
+                    self._clouds.append((stamp, voxel_downsample(near, slam.map_voxel)))
+                else:
+                    self.map.insert(transform_points(T, near.astype(np.float64)))
+        if self._T_prev is not None:
+            self.motion.set_constant_velocity(invert_se3(self._T_prev) @ T, stamp - self._t_prev)
+        self._T_prev, self._t_prev = T, stamp
+        frame = Frame(
+            stamp=stamp,
+            T_world_base=T,
+            information=information,
+            cloud_base=np.asarray(source.points())[:, :3].astype(np.float32),
+            T_prev_curr=T_prev_curr,
+            status=status,
+            reason=reason,
+        )
+        result = self.backend.add_frame(frame)
+        return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
+
+    # --- queries ------------------------------------------------------------------------------------
+    def trees(self) -> list[TreeRecord]:
+        """Current tree list: the back end's landmarks (graph mode) or the last ``finish`` result."""
+        live = self.backend.trees()
+        return live if live else list(self._trees)
+
+    def stats(self) -> dict[str, int | float]:
+        """Counters: scans, registered, fallbacks (and by reason), skipped (and by reason), map size, back-end counters."""
+        out: dict[str, int | float] = {k: int(v) for k, v in self.counters.items()}
+        for key in ("scans", "registered", "fallbacks", "skipped"):
+            out.setdefault(key, 0)
+        out["local_map_voxels"] = len(self.local_map)
+        out.update({k: v for k, v in self.backend.stats().items()})
+        return out
+
+    def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
+        """The output map (M,3) float32: incremental in icp mode, rebuilt from the final poses in graph mode."""
+        if not self._keep_clouds:
+            return self.map.points()
+        rebuilt = VoxelMap(self.config.slam.map_voxel)
+        poses_by_stamp = poses_by_stamp or {}
+        for i, (stamp, cloud) in enumerate(self._clouds):
+            T = poses_by_stamp.get(stamp)
+            if T is not None:
+                rebuilt.insert(transform_points(T, cloud.astype(np.float64)))
+            if on_progress:
+                on_progress(i + 1, len(self._clouds))
+        return rebuilt.points()
+
+    def finish(self, on_progress: ProgressCallback | None = None, complete: bool = True, estimate_trees: bool = True) -> MapResult:
+        """Final trajectory, map (rebuilt from the final poses) and the DBH library's trees on it."""
+        from slam.trees import trees_on_map
+
+        stamps, poses = self.backend.trajectory()
+        map_points = self.map_points({float(s): p for s, p in zip(stamps, poses)}, on_progress)
+        trees: list[TreeRecord] = []
+        if estimate_trees and len(map_points):
+            trees = trees_on_map(map_points, self.config, landmarks=self.backend.trees())
+        self._trees = trees
+        stats = self.stats()
+        stats["map_points"] = int(len(map_points))
+        stats["trees"] = len(trees)
+        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete)

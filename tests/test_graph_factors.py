@@ -1,0 +1,81 @@
+"""Trunk landmark factor: analytic Jacobians against numerical differentiation, and its error."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import L, X
+
+from slam.graph.factors import trunk_error, trunk_factor
+
+
+def _random_pose(rng) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.3, 3)), rng.normal(0, 5, 3))
+
+
+def _numerical_jacobians(pose, landmark, point, eps=1e-6):
+    J_pose = np.zeros((2, 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = eps
+        plus = trunk_error(pose.retract(d), landmark, point)[0]
+        minus = trunk_error(pose.retract(-d), landmark, point)[0]
+        J_pose[:, i] = (plus - minus) / (2 * eps)
+    J_landmark = np.zeros((2, 2))
+    for i in range(2):
+        d = np.zeros(2)
+        d[i] = eps
+        J_landmark[:, i] = (trunk_error(pose, landmark + d, point)[0] - trunk_error(pose, landmark - d, point)[0]) / (2 * eps)
+    return J_pose, J_landmark
+
+
+@pytest.mark.parametrize("trial", range(10))
+def test_trunk_factor_jacobians_match_central_differences(rng, trial):
+    for _ in range(trial + 1):
+        pose = _random_pose(rng)
+    landmark = rng.normal(0, 5, 2)
+    point = rng.normal(0, 4, 3)
+    _, J_pose, J_landmark = trunk_error(pose, landmark, point)
+    num_pose, num_landmark = _numerical_jacobians(pose, landmark, point)
+    np.testing.assert_allclose(J_pose, num_pose, atol=1e-6)
+    np.testing.assert_allclose(J_landmark, num_landmark, atol=1e-8)
+
+
+def test_custom_factor_linearisation_matches_central_differences(rng):
+    pose = _random_pose(rng)
+    landmark = np.array([3.0, -2.0])
+    point = np.array([4.0, 1.0, 0.4])
+    factor = trunk_factor(X(0), L(0), point, gtsam.noiseModel.Unit.Create(2))
+    values = gtsam.Values()
+    values.insert(X(0), pose)
+    values.insert(L(0), landmark)
+    A = factor.linearize(values).jacobian()[0]
+    num_pose, num_landmark = _numerical_jacobians(pose, landmark, point)
+    # unit noise: the whitened Jacobian is the Jacobian, keys in order X then L
+    np.testing.assert_allclose(A[:, :6], num_pose, atol=1e-6)
+    np.testing.assert_allclose(A[:, 6:8], num_landmark, atol=1e-8)
+
+
+def test_trunk_error_is_zero_for_a_consistent_observation_and_grows_with_offset():
+    pose = gtsam.Pose3(gtsam.Rot3.Yaw(np.pi / 2), np.array([1.0, 2.0, 0.3]))
+    # a trunk 5 m ahead of a vehicle facing +y stands at (1, 7)
+    point = np.array([5.0, 0.0, 1.0])
+    np.testing.assert_allclose(trunk_error(pose, np.array([1.0, 7.0]), point)[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(trunk_error(pose, np.array([1.2, 7.0]), point)[0], [-0.2, 0.0], atol=1e-12)
+
+
+def test_a_landmark_is_recovered_from_three_poses():
+    truth = np.array([4.0, 3.0])
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 0.05)
+    for i in range(3):
+        pose = gtsam.Pose3(gtsam.Rot3.Yaw(0.3 * i), np.array([i, 0.0, 0.0]))
+        graph.add(gtsam.PriorFactorPose3(X(i), pose, gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+        point = pose.transformTo(np.r_[truth, 1.3])
+        graph.add(trunk_factor(X(i), L(0), point, noise))
+        values.insert(X(i), pose)
+    values.insert(L(0), np.array([0.0, 0.0]))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    np.testing.assert_allclose(result.atPoint2(L(0)), truth, atol=1e-6)
