@@ -96,6 +96,16 @@ class DbhConfig(StrictModel):
     """Sub-slices with more points are thinned (seeded) to this many: bounds the batched fits' memory."""
     max_dbh_m: float = Field(2.0, gt=0.0)
     """Largest plausible diameter, metres: larger fits are rejected as failed."""
+    min_cylinder_share: float = Field(0.5, ge=0.0, le=1.0)
+    """Share of the n_cyls sub-slices that must give a plausible cylinder for a DBH (else fit_failed)."""
+    max_tilt_deg: float = Field(35.0, gt=0.0, le=90.0)
+    """A cylinder whose axis leans more than this from the vertical is rejected (a branch, not a stem), degrees."""
+    max_cylinder_spread: float = Field(0.25, gt=0.0)
+    """Largest robust relative spread (1.4826 MAD / median; for two, their standard deviation / mean) of the sub-slice diameters;
+    beyond it the tree is fit_failed (the sub-slices fitted different things: branches, clutter)."""
+    continuity_filter: bool = True
+    """RANSAC draws and scores circles only on vertically continuous points (columns occupied through
+    most of the slice), so branches and foliage cannot outvote the stem; off = the paper's plain RANSAC."""
     seed: int = 0
     """Seed of RANSAC sampling and thinning (runs are reproducible)."""
     ground: GroundConfig = GroundConfig()

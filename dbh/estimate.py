@@ -15,18 +15,23 @@ never stops the run. Units: metres.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from dbh.config import DbhConfig
-from dbh.fit import CylinderBatch, estimate_normals, fit_cylinder_batch, pad_groups
+from dbh.fit import CylinderBatch, estimate_normals, fit_cylinder_batch, pad_groups, vertical_continuity
 from dbh.ground import GroundModel
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
 
 STATUSES = ("ok", "too_few_points", "fit_failed", "outside_map")
+
+CONTINUITY_LAYERS = 6
+"""Layers of the slice for the vertical-continuity test of RANSAC's scoring points."""
+CONTINUITY_MIN = 0.66
+"""A point is vertically continuous when its column is occupied in at least this share of the layers."""
 
 MEDIAN_EFFICIENCY = np.sqrt(np.pi / 2.0)
 """Standard error of a median of normal samples over that of their mean (1.2533)."""
@@ -205,6 +210,11 @@ def fit_slices(
     pts, tidx, dz = slices.points[inside], slices.tree_index[inside], dz[inside]
     nrm = normals[inside] if needs_normals else None
     n_points = np.bincount(tidx, minlength=T)
+    continuous = None
+    if config.continuity_filter and len(pts):
+        n_layers = CONTINUITY_LAYERS
+        layer = np.clip(np.floor((dz + h / 2.0) / h * n_layers).astype(np.int64), 0, n_layers - 1)
+        continuous = vertical_continuity(pts, tidx, layer, n_layers) >= CONTINUITY_MIN
     C = config.n_cyls
     sub = np.clip(np.floor((dz + h / 2.0) / h * C).astype(np.int64), 0, C - 1)
     group = tidx * C + sub
@@ -241,6 +251,9 @@ def fit_slices(
         rows = np.concatenate([order[starts[g] : starts[g] + group_counts[g]] for g in chunk])
         local_group = np.repeat(np.arange(len(chunk)), group_counts[chunk])
         P, mask, index = pad_groups(pts[rows], local_group, len(chunk), config.max_points_per_cylinder, rng)
+        score_mask = None
+        if continuous is not None:
+            score_mask = mask & continuous[rows][np.maximum(index, 0)]
         N = None
         if nrm is not None:
             N = np.where(mask[..., None], nrm[rows][np.maximum(index, 0)], 0.0)
@@ -259,7 +272,11 @@ def fit_slices(
                 min_points=config.min_points_per_cylinder,
                 max_radius=config.max_dbh_m / 2.0,
                 rng=rng,
+                score_mask=score_mask,
             )
+            too_tilted = fit.ok & (fit.axis[:, 2] < np.cos(np.radians(config.max_tilt_deg)))
+            if too_tilted.any():
+                fit = replace(fit, ok=fit.ok & ~too_tilted)
             _store(fit, chunk, diameters, sigmas, rms, axes, centers, ok)
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:  # one bad batch must not stop the run
             log.warning("a batch of %d sub-slices failed (%s); its trees are marked fit_failed", len(chunk), exc)
@@ -296,6 +313,25 @@ def fit_slices(
                                    cylinder_diameters_m=tuple(d2[t].tolist()), **common))
             continue
         sel = ok2[t]
+        need = max(1, int(np.ceil(config.min_cylinder_share * C - 1e-9)))
+        if k < need:
+            results.append(TreeDbh(
+                x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status="fit_failed",
+                reason=f"only {k} of {C} sub-slices gave a plausible cylinder (need {need})",
+                cylinder_diameters_m=tuple(d2[t].tolist()), **common))
+            continue
+        if k >= 2:
+            good = d2[t][sel]
+            if k == 2:
+                spread = abs(good[0] - good[1]) / np.sqrt(2.0) / np.mean(good)
+            else:
+                spread = 1.4826 * np.median(np.abs(good - np.median(good))) / np.median(good)
+            if spread > config.max_cylinder_spread:
+                results.append(TreeDbh(
+                    x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status="fit_failed",
+                    reason=f"the sub-slice cylinders disagree (robust spread {100 * spread:.0f} % of the diameter)",
+                    cylinder_diameters_m=tuple(d2[t].tolist()), **common))
+                continue
         ax = np.median(axes[t * C : (t + 1) * C][sel], axis=0)
         ax = ax / np.linalg.norm(ax)
         cen = centers[t * C : (t + 1) * C][sel]

@@ -28,6 +28,9 @@ from scipy.spatial import cKDTree
 
 CIRCLE_METHODS = ("hyper", "pratt", "taubin")
 
+MAX_INTERIOR_SHARE = 0.25
+"""A fitted cylinder is rejected when the points well inside it exceed this share of its inliers."""
+
 _FLOAT_TINY = 1e-300
 
 
@@ -77,6 +80,44 @@ def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
     n = mask.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return (values * mask[..., None]).sum(axis=1) / n[:, None]
+
+
+def vertical_continuity(
+    points: np.ndarray,
+    group: np.ndarray,
+    layer: np.ndarray,
+    n_layers: int,
+    cell_m: float = 0.06,
+) -> np.ndarray:
+    """Fraction (N,) of a group's horizontal layers in which each point's column is occupied.
+
+    The xy plane of every group is cut into ``cell_m`` cells; a column is the
+    3x3 cells around a point's cell; the result is how many of the
+    ``n_layers`` layers (``layer (N,)`` in ``[0, n_layers)``) put at least one
+    point in that column, over ``n_layers``. A stem's surface is occupied at
+    every height (close to 1); branches, foliage and noise only in a few layers.
+    """
+    points = np.asarray(points, float)
+    group = np.asarray(group, np.int64)
+    if len(points) == 0:
+        return np.zeros(0)
+    n_groups = int(group.max()) + 1
+    low = np.full((n_groups, 2), np.inf)
+    np.minimum.at(low, group, points[:, :2])
+    ij = np.floor((points[:, :2] - low[group]) / cell_m).astype(np.int64) + 1
+    K = int(ij.max()) + 3
+    key = (group * K + ij[:, 0]) * K + ij[:, 1]
+    cells, inverse = np.unique(key, return_inverse=True)
+    bits = np.zeros(len(cells), np.int64)
+    np.bitwise_or.at(bits, inverse, np.left_shift(1, np.clip(layer, 0, 62).astype(np.int64)))
+    column = np.zeros(len(cells), np.int64)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            neighbour = cells + dx * K + dy
+            pos = np.minimum(np.searchsorted(cells, neighbour), len(cells) - 1)
+            found = cells[pos] == neighbour
+            column |= np.where(found, bits[pos], 0)
+    return np.bitwise_count(column[inverse]).astype(float) / n_layers
 
 
 # ---------------------------------------------------------------- circles
@@ -238,31 +279,47 @@ def ransac_circles(
     min_radius: float = 0.0,
     score_points: int = 96,
     work_budget: int = 4_000_000,
+    score_mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """RANSAC inliers (B, M) of padded 2D sets: the three-point circle with most points within ``eps``.
 
     Each set draws ``iterations`` three-point circles; they are scored on a
     random subset of at most ``score_points`` of its points (the count of
-    inliers there estimates the count over all points), and the best one's
-    inliers are then taken over all points. Hypotheses with a radius outside
+    inliers there estimates the count over all points) as inliers minus the
+    points well inside the circle (a trunk is opaque, so a circle around a
+    crown or a whorl of branches loses), and the best one's inliers are then
+    taken over all points. Hypotheses with a radius outside
     ``[min_radius, max_radius]`` are skipped. Sets with fewer than 3 points
-    come back with no inliers.
+    come back with no inliers. With ``score_mask (B, M)``, hypotheses are
+    drawn from and scored on the masked points only (e.g. the vertically
+    continuous ones, so that branches cannot outvote the stem); a set with
+    fewer than 10 such points uses all of its points.
     """
     B, M = mask.shape
     n = mask.sum(axis=1)
     centroid = np.where(np.isfinite(c := _masked_mean(xy, mask)), c, 0.0)
     local = (xy - centroid[:, None, :]) * mask[..., None]
-    safe_n = np.maximum(n, 1)
+    eligible = mask if score_mask is None else (score_mask & mask)
+    n_eligible = eligible.sum(axis=1)
+    eligible = np.where((n_eligible >= 10)[:, None], eligible, mask)
+    n_eligible = eligible.sum(axis=1)
+    # the eligible points of every set first, so that [0, n_eligible) indexes them
+    eligible_order = np.argsort(~eligible, axis=1, kind="stable")
+    safe_n = np.maximum(n_eligible, 1)
     S = min(score_points, M)
-    score_idx = np.floor(rng.random((B, S)) * safe_n[:, None]).astype(np.int64)
     rows_all = np.arange(B)[:, None]
+    score_idx = eligible_order[rows_all, np.floor(rng.random((B, S)) * safe_n[:, None]).astype(np.int64)]
     scored = local[rows_all, score_idx]  # (B, S, 2)
     picks = np.floor(rng.random((B, iterations, 3)) * safe_n[:, None, None]).astype(np.int64)
+    picks = eligible_order[rows_all[..., None], picks]
     p1, p2, p3 = (local[rows_all, picks[..., k]] for k in range(3))
     center, radius = circles_from_three_points(p1, p2, p3)
     plausible = (radius <= max_radius) & (radius >= min_radius)
     lo2 = np.maximum(radius - eps, 0.0) ** 2
     hi2 = (radius + eps) ** 2
+    # a stem is opaque: points well inside a hypothesis circle (branches, a crown's envelope) count against it
+    with np.errstate(invalid="ignore"):
+        in2 = np.nan_to_num(np.maximum(radius - np.maximum(2.0 * eps, 0.25 * radius), 0.0) ** 2)
     score = np.zeros((B, iterations), np.int64)
     chunk = max(1, work_budget // max(1, iterations * S))
     for lo in range(0, B, chunk):
@@ -270,7 +327,8 @@ def ransac_circles(
         dx = scored[sl, None, :, 0] - center[sl, :, None, 0]
         dy = scored[sl, None, :, 1] - center[sl, :, None, 1]
         d2 = dx * dx + dy * dy
-        score[sl] = ((d2 > lo2[sl, :, None]) & (d2 < hi2[sl, :, None])).sum(axis=2)
+        inside = (d2 < in2[sl, :, None]).sum(axis=2)
+        score[sl] = ((d2 > lo2[sl, :, None]) & (d2 < hi2[sl, :, None])).sum(axis=2) - inside
     score = np.where(plausible, score, -1)
     best = np.argmax(score, axis=1)
     rows = np.arange(B)
@@ -493,6 +551,7 @@ def fit_cylinder_batch(
     min_points: int = 8,
     max_radius: float = 1.0,
     rng: np.random.Generator | None = None,
+    score_mask: np.ndarray | None = None,
 ) -> CylinderBatch:
     """The paper's per-slice pipeline on B padded sub-slices ``points (B, M, 3)``.
 
@@ -500,7 +559,8 @@ def fit_cylinder_batch(
     to it, RANSAC with tolerance ``eps``, algebraic circle fit on the
     inliers, then optional C_NLS / C_NLSN refinement on the inliers starting
     from that circle. A set with fewer than ``min_points`` points or inliers,
-    or a radius above ``max_radius``, is not ``ok``.
+    or a radius above ``max_radius``, is not ``ok``. ``score_mask`` restricts
+    RANSAC's hypotheses and scoring (see ``ransac_circles``).
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     B = len(points)
@@ -521,7 +581,7 @@ def fit_cylinder_batch(
     xy = np.stack([np.einsum("bmi,bi->bm", local, e1), np.einsum("bmi,bi->bm", local, e2)], axis=-1)
     xy = np.where(mask[..., None], xy, 0.0)
 
-    inliers = ransac_circles(xy, mask, eps, ransac_iterations, rng, max_radius=max_radius)
+    inliers = ransac_circles(xy, mask, eps, ransac_iterations, rng, max_radius=max_radius, score_mask=score_mask)
     circle = fit_circles(xy, inliers, circle_method)
     # one consensus refresh around the algebraic circle, then refit
     refreshed = (np.abs(circle_residuals(xy, np.nan_to_num(circle.center), np.nan_to_num(circle.radius))) < eps) & mask
@@ -576,6 +636,13 @@ def fit_cylinder_batch(
             )
         center3 = center3 + origin
     ok = ok & np.isfinite(radius) & (radius > 0) & (radius <= max_radius) & np.isfinite(rms)
+    # a trunk is opaque: a cylinder with many points well inside it is a crown's or a whorl's envelope
+    w = points - center3[:, None, :]
+    wa = np.einsum("bmi,bi->bm", w, np.nan_to_num(axis))
+    axial = np.sqrt(np.maximum((w * w).sum(-1) - wa * wa, 0.0))
+    with np.errstate(invalid="ignore"):
+        interior = ((axial < (radius - np.maximum(2.0 * eps, 0.25 * radius))[:, None]) & mask).sum(axis=1)
+    ok = ok & (interior <= MAX_INTERIOR_SHARE * np.maximum(n_used, 1))
     nan = np.nan
     return CylinderBatch(
         axis=np.where(ok[:, None], axis, nan),

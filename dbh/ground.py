@@ -102,8 +102,43 @@ def _neighbourhood_median(grid: np.ndarray, radius: int) -> np.ndarray:
             return np.nanmedian(stack, axis=0)
 
 
+GROUND_LAYER_M = 0.10
+"""Thickness of the layer above a cell's low percentile whose median is the cell's ground height, metres."""
+
+
+def _cell_ground(points, flat_index, n_cells, z, percentile):
+    """Per-cell low percentile of ``z`` and the median of the layer just above it (NaN for empty cells)."""
+    z_span = float(np.ptp(z)) + 1.0
+    # one float sort key (cell, then z) is faster than a two-key lexsort
+    order = np.argsort(flat_index * z_span + (z - z.min()), kind="stable")
+    sorted_cells = flat_index[order]
+    sorted_z = z[order]
+    counts = np.bincount(sorted_cells, minlength=n_cells)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    occupied = counts > 0
+    low = np.full(n_cells, np.nan)
+    pick = starts[occupied] + np.floor(percentile / 100.0 * (counts[occupied] - 1)).astype(np.int64)
+    low[occupied] = sorted_z[pick]
+    # median of the points in [low, low + layer]: sorted within the cell, so it is a rank lookup
+    in_layer = (sorted_z >= low[sorted_cells]) & (sorted_z <= low[sorted_cells] + GROUND_LAYER_M)
+    layer_count = np.bincount(sorted_cells[in_layer], minlength=n_cells)
+    # cells are contiguous in the sorted order and the layer starts at the cell's pick
+    first = np.zeros(n_cells, np.int64)
+    first[occupied] = pick
+    has = layer_count > 0
+    ground = low.copy()
+    ground[has] = sorted_z[first[has] + (layer_count[has] - 1) // 2]
+    return ground, occupied
+
+
 def build_dtm(points: np.ndarray, config: GroundConfig | None = None) -> GroundModel:
-    """Raster DTM of a map ``points (N, 3)``; raises ``InputError`` on an empty map."""
+    """Raster DTM of a map ``points (N, 3)``; raises ``InputError`` on an empty map.
+
+    Two passes: the first gives a rough surface and its gradient; the second
+    takes each point's height relative to the local slope (so a steep cell's
+    low percentile is not its downhill corner) and uses the median of the
+    lowest 10 cm layer of each cell.
+    """
     config = config or GroundConfig()
     points = np.asarray(points, float)
     if len(points) == 0:
@@ -113,34 +148,31 @@ def build_dtm(points: np.ndarray, config: GroundConfig | None = None) -> GroundM
     ij = np.floor((points[:, :2] - origin) / cell).astype(np.int64)
     nx, ny = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
     flat_index = ij[:, 1] * nx + ij[:, 0]
-    # one float sort key (cell, then z) is faster than a two-key lexsort
-    z_span = float(np.ptp(points[:, 2])) + 1.0
-    order = np.argsort(flat_index * z_span + (points[:, 2] - points[:, 2].min()), kind="stable")
-    sorted_cells = flat_index[order]
-    counts = np.bincount(sorted_cells, minlength=nx * ny)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    occupied = counts > 0
-    pick = starts[occupied] + np.floor(config.percentile / 100.0 * (counts[occupied] - 1)).astype(np.int64)
-    grid = np.full(nx * ny, np.nan)
-    grid[occupied] = points[order[pick], 2]
-    grid = grid.reshape(ny, nx)
-    support = occupied.reshape(ny, nx)
-
-    # reject cells that stand out from their neighbourhood (twice: a cluster of bad cells shrinks)
-    radius = 2
+    support = np.bincount(flat_index, minlength=nx * ny).reshape(ny, nx) > 0
+    z = points[:, 2]
+    grid = None
     for _ in range(2):
-        median = _neighbourhood_median(grid, radius)
-        bad = np.isfinite(grid) & np.isfinite(median) & (np.abs(grid - median) > config.max_step_m)
-        # a lone cell has no neighbours to compare with: keep it
-        grid = np.where(bad, np.nan, grid)
+        ground, _ = _cell_ground(points, flat_index, nx * ny, z, config.percentile)
+        grid = _reject_and_fill(ground.reshape(ny, nx), config)
+        if grid.shape[0] < 2 or grid.shape[1] < 2:
+            break
+        gy, gx = np.gradient(grid, cell)
+        centre = origin + (ij + 0.5) * cell
+        offset = points[:, :2] - centre
+        z = points[:, 2] - gx[ij[:, 1], ij[:, 0]] * offset[:, 0] - gy[ij[:, 1], ij[:, 0]] * offset[:, 1]
+    return GroundModel(origin=origin, cell_m=cell, heights=grid, support=_dilate(support))
 
+
+def _reject_and_fill(grid: np.ndarray, config: GroundConfig) -> np.ndarray:
+    """Reject cells that stand out from their 5x5 neighbourhood (twice), then fill the holes."""
+    for _ in range(2):
+        median = _neighbourhood_median(grid, 2)
+        bad = np.isfinite(grid) & np.isfinite(median) & (np.abs(grid - median) > config.max_step_m)
+        grid = np.where(bad, np.nan, grid)
     valid = np.isfinite(grid)
     if not valid.any():
         raise InputError("no ground cells left in the map")
-    if not valid.all():
-        grid = _fill_holes(grid, valid)
-    support = _dilate(support)
-    return GroundModel(origin=origin, cell_m=cell, heights=grid, support=support)
+    return grid if valid.all() else _fill_holes(grid, valid)
 
 
 def _fill_holes(grid: np.ndarray, valid: np.ndarray) -> np.ndarray:

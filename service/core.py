@@ -189,7 +189,10 @@ class ServiceCore:
         points = self.pipeline.map_points()
         if not len(points):
             return []
-        found = [replace(t, updated_at=self._last_stamp) for t in trees_on_map(points, self.config, landmarks=current)]
+        found = trees_on_map(points, self.config, landmarks=current)
+        if isinstance(found, tuple):  # (TreeRecords, the DBH library's estimates)
+            found = found[0]
+        found = [replace(t, updated_at=self._last_stamp) for t in found]
         changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
         return self.publish_trees(changed)
 

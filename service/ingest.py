@@ -287,7 +287,8 @@ class Worker:
                 log.warning("pipeline rejected a %s sample at %.3f: %s", kind, stamp, exc)
 
     def _covered(self, t_end: float) -> bool:
-        kinds = {k for _, _, k, _ in self._pending} | set(self._last_fed)
+        """True when every inertial stream seen so far has a sample at or after ``t_end``."""
+        kinds = (set(self._pending_last) | set(self._last_fed)) & {"imu", "odom"}
         return all(max(self._pending_last.get(k, -1e300), self._last_fed.get(k, -1e300)) >= t_end for k in kinds)
 
     def _process_scan(self, envelope: Envelope) -> None:

@@ -17,8 +17,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from typing import Callable, Iterable
+
 from service.core import ServiceCore
 from service.ingest import Envelope
+from treeslam.errors import ConfigError
+from treeslam.outputs import prepare_output_dir
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
@@ -51,17 +55,14 @@ def make_pipeline(config, bag_info=None):
     return Pipeline(config, extrinsics)
 
 
-def feed_bag(core: ServiceCore, bag_path: str | Path, config, rate: float | None = None, on_progress: ProgressCallback | None = None, total_scans: int = 0):
-    """Push a bag's events into ``core.queues`` (blocking on the lidar ring); ``rate`` paces by bag time.
+def feed_events(core: ServiceCore, events: Iterable[tuple[str, float, object]], rate: float | None = None, on_progress: ProgressCallback | None = None, total_scans: int = 0) -> int:
+    """Push ``(kind, t, msg)`` events into ``core.queues`` as live callbacks would (blocking on the lidar ring).
 
-    Returns the bag reader's skip counters. ``rate=None`` is as fast as the worker goes.
+    ``rate`` 1.0 paces by message time (real time), None goes as fast as the worker. Returns scans pushed.
     """
-    from slam.bag import BagStats, read_events
-
-    stats = BagStats()
     wall0 = bag0 = None
     scans = 0
-    for kind, t, msg in read_events(bag_path, config.sensors, stats):
+    for kind, t, msg in events:
         if rate is not None:
             if wall0 is None:
                 wall0, bag0 = time.monotonic(), t
@@ -74,12 +75,13 @@ def feed_bag(core: ServiceCore, bag_path: str | Path, config, rate: float | None
             scans += 1
             if on_progress:
                 on_progress(scans, total_scans)
-    return stats.as_dict()
+    return scans
 
 
-def replay_bag(
-    bag_path: str | Path,
+def replay_events(
+    events: Iterable[tuple[str, float, object]],
     config,
+    pipeline=None,
     out_dir: str | Path | None = None,
     rate: float | None = None,
     serve: bool = False,
@@ -87,29 +89,23 @@ def replay_bag(
     on_progress: ProgressCallback | None = None,
     on_finish_progress: ProgressCallback | None = None,
     listeners: list | None = None,
+    total_scans: int = 0,
+    source_stats: Callable[[], dict] | None = None,
 ) -> ReplayResult:
-    """Replay ``bag_path`` through the service handlers; write outputs to ``out_dir`` when given.
+    """Run typed ``(kind, t, msg)`` events through the service handlers and finish the map.
 
+    The in-process path of ``treeslam demo``: ``replay_events(sim.api.simulate_events(...), config)``.
     ``rate`` 1.0 is real time, None as fast as possible; ``serve`` publishes
     tree and pose updates and answers queries over Zenoh while it runs
     (``config.service.session``); ``listeners`` get every update in process
-    (``on_trees(payloads)``, ``on_pose(payload)``). This is the function the
-    ``demo`` command calls.
+    (``on_trees(payloads)``, ``on_pose(payload)``); ``out_dir`` gets the
+    same files as ``treeslam map``.
     """
-    from slam.bag import bag_info
-
     if rate is not None and rate <= 0:
-        from treeslam.errors import ConfigError
-
         raise ConfigError(f"--rate must be > 0, got {rate}")
-    out = None
-    if out_dir is not None:
-        from treeslam.outputs import prepare_output_dir
-
-        out = prepare_output_dir(out_dir, force=force)
+    out = prepare_output_dir(out_dir, force=force) if out_dir is not None else None
     start = time.monotonic()
-    info = bag_info(bag_path, config.sensors)
-    pipeline = make_pipeline(config, info)
+    pipeline = pipeline if pipeline is not None else make_pipeline(config)
     core = ServiceCore(config, pipeline)
     core.listeners.extend(listeners or [])
     node = None
@@ -120,7 +116,7 @@ def replay_bag(
     try:
         core.start()
         try:
-            bag_stats = feed_bag(core, bag_path, config, rate, on_progress, info.counts.get("scan", 0))
+            feed_events(core, events, rate, on_progress, total_scans)
         finally:
             core.stop(timeout=None)
         map_result = pipeline.finish(on_finish_progress)
@@ -129,10 +125,27 @@ def replay_bag(
     finally:
         if node is not None:
             node.close()
-    result = ReplayResult(map_result, status, bag_stats, out, time.monotonic() - start)
+    result = ReplayResult(map_result, status, source_stats() if source_stats else {}, out, time.monotonic() - start)
     if out is not None:
         write_replay_outputs(result, config, out)
     return result
+
+
+def replay_bag(bag_path: str | Path, config, out_dir: str | Path | None = None, **kwargs) -> ReplayResult:
+    """Replay a ROS1/ROS2 bag through the service handlers (see ``replay_events`` for the options)."""
+    from slam.bag import BagStats, bag_info, read_events
+
+    info = bag_info(bag_path, config.sensors)
+    stats = BagStats()
+    return replay_events(
+        read_events(bag_path, config.sensors, stats),
+        config,
+        pipeline=make_pipeline(config, info),
+        out_dir=out_dir,
+        total_scans=info.counts.get("scan", 0),
+        source_stats=stats.as_dict,
+        **kwargs,
+    )
 
 
 def write_replay_outputs(result: ReplayResult, config, out: Path) -> None:

@@ -75,22 +75,29 @@ def truth_map(
         raise ConfigError(f"scan_stride must be >= 1, got {scan_stride}")
     sim = _simulation(site, trajectory, speed, seed, duration)
     ids = np.arange(0, sim.n_scans, int(scan_stride))
-    points, classes, tree_index = [], [], []
+    # upper-bound buffers: untouched pages are never committed, so memory is what the points really take
+    capacity = len(ids) * sim.lidar.n_rays
+    points = np.empty((capacity, 3), np.float32)
+    classes = np.empty(capacity, np.uint8)
+    tree_index = np.empty(capacity, np.int32)
+    n = 0
     for done, k in enumerate(ids, 1):
         _, hits = sim.scan(int(k))
-        points.append(hits.world_points.astype(np.float32))
-        classes.append(hits.classes)
-        tree_index.append(hits.tree_index)
+        m = len(hits.classes)
+        points[n : n + m] = hits.world_points
+        classes[n : n + m] = hits.classes
+        tree_index[n : n + m] = hits.tree_index
+        n += m
         if on_progress is not None:
             on_progress(done, len(ids))
     stamps = sim.scan_stamps(int(scan_stride))
     return TruthMap(
-        points=np.concatenate(points) if points else np.zeros((0, 3), np.float32),
+        points=points[:n],
         trees=sim.forest.trees,
         stamps=stamps,
         poses=sim.base_poses(stamps),
-        classes=np.concatenate(classes) if classes else np.zeros(0, np.uint8),
-        tree_index=np.concatenate(tree_index) if tree_index else np.zeros(0, np.int32),
+        classes=classes[:n],
+        tree_index=tree_index[:n],
         site=sim.forest.summary(),
     )
 

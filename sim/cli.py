@@ -21,10 +21,13 @@ def simulate(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar on stderr."),
 ) -> None:
     """Simulate a forest drive: write a ROS bag, truth/trees.csv, truth/trajectory.tum, site.yaml, config.yaml."""
+    from sim.bag import BAG_FORMATS
     from sim.run import make_config, write_run
     from treeslam.errors import ConfigError
     from treeslam.progress import progress_bar
 
+    if fmt not in BAG_FORMATS:
+        raise ConfigError(f"unknown bag format {fmt!r}; choose one of {', '.join(BAG_FORMATS)}")
     if duration is not None and duration <= 0:
         raise ConfigError(f"--duration must be > 0 seconds, got {duration}")
     cfg = make_config(config, site=site, trajectory=trajectory, seed=seed, duration_s=duration, speed_m_s=speed)

@@ -28,8 +28,8 @@ point by under 40 um at 1 m/s, and one time per firing keeps every ray exactly a
 class ScanHits:
     """World-frame detail of one simulated sweep, aligned with the ``Scan``'s points."""
 
-    world_points: np.ndarray
-    """Measured points placed with the exact per-point sensor pose (N,3) float64, world frame."""
+    world_points: np.ndarray | None
+    """Measured points placed with the exact per-point sensor pose (N,3) float64, world frame (None if not asked for)."""
     classes: np.ndarray
     """What each return hit (N,) uint8: index into ``sim.forest.CLASS_NAMES``."""
     tree_index: np.ndarray
@@ -56,6 +56,9 @@ class Hdl32:
         self.firing_times = np.arange(self.n_firings) * (self.period / self.n_firings)
         self.point_times = np.repeat(self.firing_times[:, None], N_LASERS, axis=1).astype(np.float32)
         self.rings = np.broadcast_to(np.arange(N_LASERS, dtype=np.uint16), (self.n_firings, N_LASERS))
+        self._flat_directions32 = self.directions.reshape(-1, 3).astype(np.float32)
+        self._flat_times = self.point_times.reshape(-1)
+        self._flat_rings = np.ascontiguousarray(self.rings.reshape(-1))
 
     @property
     def n_rays(self) -> int:
@@ -75,15 +78,18 @@ class Hdl32:
         w = ((i - seg * knot_every) / knot_every)[:, None, None]
         return knot_poses[seg] * (1 - w) + knot_poses[seg + 1] * w
 
-    def sweep(self, forest: Forest, trajectory, t_start: float, rng: np.random.Generator, stamp: float) -> tuple[Scan, ScanHits]:
-        """Simulate the sweep starting at run time ``t_start`` (s); ``stamp`` is its ROS time (s)."""
+    def sweep(self, forest: Forest, trajectory, t_start: float, rng: np.random.Generator, stamp: float,
+              with_world: bool = True) -> tuple[Scan, ScanHits]:
+        """Simulate the sweep starting at run time ``t_start`` (s); ``stamp`` is its ROS time (s).
+
+        ``with_world`` also places every return in the world frame with its exact pose (``ScanHits.world_points``).
+        """
         import open3d as o3d
 
         poses = self.firing_poses(trajectory, t_start)  # (F,4,4) T_world_lidar
         dirs_world = np.matmul(self.directions, np.swapaxes(poses[:, :3, :3], 1, 2))  # (F,32,3)
-        origins = np.broadcast_to(poses[:, None, :3, 3], dirs_world.shape)
         rays = np.empty(dirs_world.shape[:2] + (6,), np.float32)
-        rays[..., :3] = origins
+        rays[..., :3] = poses[:, None, :3, 3]
         rays[..., 3:] = dirs_world
         rays = rays.reshape(-1, 6)
         hit = forest.scene.cast_rays(o3d.core.Tensor(rays))
@@ -93,31 +99,32 @@ class Hdl32:
         normals = hit["primitive_normals"].numpy()
 
         m = self.model
-        d_flat = dirs_world.reshape(-1, 3)
         valid = np.flatnonzero(np.isfinite(t_hit) & (t_hit >= m.min_range_m) & (t_hit <= m.max_range_m))
-        cos_incidence = np.abs(np.sum(normals[valid] * d_flat[valid], axis=1))
-        lost = rng.random(len(valid)) < m.dropout_probability * (1.0 + (cos_incidence < 0.2))
+        cos_incidence = np.abs(np.einsum("ij,ij->i", normals[valid], rays[valid, 3:]))
+        lost = rng.random(len(valid), np.float32) < m.dropout_probability * (1.0 + (cos_incidence < 0.2))
         idx = valid[~lost]
         cos_incidence = cos_incidence[~lost]
-        measured = t_hit[idx].astype(np.float64) + rng.standard_normal(len(idx)) * m.range_sigma_m
+        measured = t_hit[idx] + rng.standard_normal(len(idx), np.float32) * np.float32(m.range_sigma_m)
         classes = geometry[idx].astype(np.uint8)
-        prim = primitive[idx]
         is_stem = classes == STEM
         tree_index = np.full(len(idx), -1, np.int32)
-        tree_index[is_stem] = forest.tree_of_stem_triangle(prim[is_stem])
+        tree_index[is_stem] = forest.tree_of_stem_triangle(primitive[idx][is_stem])
         reflect = np.array([forest.reflectivity.get(k, 0.3) for k in range(len(CLASS_NAMES))], np.float32)[classes]
         reflect[is_stem] = forest.stem_reflectivity[tree_index[is_stem]]
-        intensity = np.clip(255.0 * reflect * (0.3 + 0.7 * cos_incidence) + rng.normal(0.0, 3.0, len(idx)), 0.0, 255.0)
+        intensity = 255.0 * reflect * (0.3 + 0.7 * cos_incidence) + rng.standard_normal(len(idx), np.float32) * np.float32(3.0)
+        np.clip(intensity, 0.0, 255.0, out=intensity)
 
-        local_dirs = self.directions.reshape(-1, 3)[idx]
-        points = (local_dirs * measured[:, None]).astype(np.float32)
-        world = origins.reshape(-1, 3)[idx] + d_flat[idx] * measured[:, None]
+        points = self._flat_directions32[idx] * measured[:, None]
+        world = None
+        if with_world:
+            d_flat = dirs_world.reshape(-1, 3)
+            world = np.broadcast_to(poses[:, None, :3, 3], dirs_world.shape).reshape(-1, 3)[idx] + d_flat[idx] * measured[:, None].astype(np.float64)
         scan = Scan(
             stamp=float(stamp),
             points=points,
-            times=self.point_times.reshape(-1)[idx],
-            intensity=intensity.astype(np.float32),
-            ring=self.rings.reshape(-1)[idx].copy(),
+            times=self._flat_times[idx],
+            intensity=intensity,
+            ring=self._flat_rings[idx],
             frame_id=self.frame_id,
         )
         return scan, ScanHits(world, classes, tree_index)

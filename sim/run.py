@@ -67,13 +67,13 @@ class Simulation:
     def duration(self) -> float:
         return self.trajectory.duration
 
-    def scan(self, index: int) -> tuple[Scan, ScanHits]:
+    def scan(self, index: int, with_world: bool = True) -> tuple[Scan, ScanHits]:
         """Sweep ``index`` (0-based) and its world-frame detail; the same index always gives the same scan."""
         if not 0 <= index < self.n_scans:
             raise IndexError(f"scan index {index} outside 0..{self.n_scans - 1}")
         t_start = index * self.lidar.period
         rng = np.random.default_rng([self.config.sim.seed, _STREAM_SCAN, index])
-        return self.lidar.sweep(self.forest, self.trajectory, t_start, rng, self.start_stamp + t_start)
+        return self.lidar.sweep(self.forest, self.trajectory, t_start, rng, self.start_stamp + t_start, with_world)
 
     def scan_stamps(self, scan_stride: int = 1) -> np.ndarray:
         """ROS stamps (s) of the sweeps ``0, stride, 2*stride, ...`` (each sweep's start)."""
@@ -99,12 +99,13 @@ class Simulation:
         times = np.concatenate([(scan_ids + 1) * period, self.imu.t, self.odom.t])
         kinds = np.concatenate([np.zeros(len(scan_ids), int), np.ones(len(self.imu.t), int), np.full(len(self.odom.t), 2)])
         index = np.concatenate([scan_ids, np.arange(len(self.imu.t)), np.arange(len(self.odom.t))])
-        order = np.lexsort((kinds, times))
+        # at equal times (to the nanosecond) IMU and odometry go first: a scan comes with the samples covering it
+        order = np.lexsort((np.where(kinds == 0, 3, kinds), np.round(times * 1e9).astype(np.int64)))
         done = 0
         for k in order:
             kind, i, t = kinds[k], int(index[k]), float(self.start_stamp + times[k])
             if kind == 0:
-                scan, _ = self.scan(i)
+                scan, _ = self.scan(i, with_world=False)
                 yield "scan", t, scan
                 done += 1
                 if on_progress is not None:

@@ -25,8 +25,12 @@ class SlamConfig(StrictModel):
     """Voxel size the scan is thinned to before registration, metres (0.3-0.5 keeps 20 Hz on 2 cores)."""
     map_voxel: float = Field(0.02, gt=0.001, le=1)
     """Voxel of the output map: one point per 2 cm voxel is the paper's one point per 8 cm^3, metres."""
-    local_map_voxel: float = Field(0.5, gt=0.05, le=5)
-    """Gaussian voxel size of the local map that scans are registered against (VGICP), metres."""
+    local_map_voxel: float = Field(0.2, gt=0.02, le=5)
+    """Voxel of the local map that scans are registered against (one point per voxel), metres."""
+    local_map_radius: float = Field(40.0, gt=5, le=500)
+    """Local-map points farther than this from the vehicle (horizontally) are dropped, metres."""
+    local_map_rebuild_scans: int = Field(5, ge=1, le=100)
+    """The registration target (points, covariances, KdTree) is rebuilt every this many registered scans."""
     max_correspondence_distance: float = Field(1.0, gt=0, le=10)
     """ICP correspondences farther apart than this are rejected, metres."""
     max_iterations: int = Field(30, ge=1, le=200)
@@ -45,7 +49,5 @@ class SlamConfig(StrictModel):
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
     map_max_range: float = Field(30.0, gt=1, le=300)
     """Only points within this range of the lidar go into the output map (DBH needs near stems), metres."""
-    local_map_lru_scans: int = Field(100, ge=5)
-    """Local-map voxels not seen for this many scans are dropped: memory follows the sensor footprint."""
     graph: GraphConfig = GraphConfig()
     """The GTSAM back end (``mode: graph``), see ``slam/graph/config.py``."""

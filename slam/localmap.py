@@ -1,9 +1,8 @@
 """Voxel maps: the local map scans register against, and the 2 cm output map.
 
-``LocalMap`` wraps small_gicp's ``GaussianVoxelMap`` (a voxel hash of point
-means and covariances, the VGICP target): insertion is incremental and voxels
-not seen for ``lru_scans`` scans are dropped, so its memory follows the sensor
-footprint, not the drive time. ``VoxelMap`` is the output map: one point per
+``LocalMap`` is the registration target: a voxel map of points within a
+radius of the vehicle (so its memory follows the area, not the drive time),
+turned into a small_gicp GICP target every few scans. ``VoxelMap`` is the output map: one point per
 ``voxel`` (2 cm = the paper's one point per 8 cm^3), kept in a hash of packed
 integer voxel keys, so its memory grows with the mapped area only.
 """
@@ -82,24 +81,55 @@ class VoxelMap:
 
 
 class LocalMap:
-    """The registration target: small_gicp Gaussian voxels (VGICP) with LRU removal of unseen voxels."""
+    """The registration target: a voxel map of world points within ``radius`` of the vehicle.
 
-    def __init__(self, voxel: float, lru_scans: int) -> None:
+    One point per ``voxel``; the small_gicp target (points with covariances and a KdTree, for GICP)
+    is rebuilt from it every ``rebuild_every`` insertions, after cropping to ``radius`` around the
+    latest pose, so memory is bounded by the area within that radius.
+    """
+
+    def __init__(self, voxel: float, radius: float, rebuild_every: int = 5, num_neighbors: int = 10) -> None:
+        self.voxel = voxel
+        self.radius = radius
+        self.rebuild_every = rebuild_every
+        self.num_neighbors = num_neighbors
+        self._points = VoxelMap(voxel, merge_every_points=1)
+        self._target = None
+        self._tree = None
+        self._since_rebuild = 0
+        self.inserted = 0
+
+    def insert(self, points_world: np.ndarray, position: np.ndarray) -> None:
+        """Add world-frame points seen from ``position`` (3,); crop and rebuild the target when due."""
+        self._points.insert(points_world)
+        self.inserted += 1
+        self._since_rebuild += 1
+        if self._target is None or self._since_rebuild >= self.rebuild_every:
+            self._rebuild(np.asarray(position, float))
+
+    def _rebuild(self, position: np.ndarray) -> None:
         import small_gicp
 
-        self.voxel = voxel
-        self._map = small_gicp.GaussianVoxelMap(voxel)
-        self._map.set_lru(horizon=lru_scans, clear_cycle=10)
-        self.inserted = 0
+        pts = self._points.points()
+        near = np.linalg.norm(pts[:, :2] - position[:2], axis=1) <= self.radius
+        if not near.all():
+            self._points = VoxelMap(self.voxel, merge_every_points=1)
+            self._points.insert(pts[near])
+            pts = self._points.points()
+        cloud = small_gicp.PointCloud(pts.astype(np.float64))
+        tree = small_gicp.KdTree(cloud)
+        small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.num_neighbors)
+        self._target, self._tree = cloud, tree
+        self._since_rebuild = 0
 
     @property
     def target(self):
-        return self._map
-
-    def insert(self, source_cloud, T_world_base: np.ndarray) -> None:
-        """Insert a preprocessed small_gicp PointCloud (base frame) at its world pose."""
-        self._map.insert(source_cloud, np.asarray(T_world_base, float))
-        self.inserted += 1
+        """(small_gicp PointCloud with covariances, its KdTree), or (None, None) before the first insert."""
+        return self._target, self._tree
 
     def __len__(self) -> int:
-        return int(self._map.size())
+        return len(self._points)
+
+    @property
+    def nbytes(self) -> int:
+        return self._points.nbytes

@@ -24,9 +24,6 @@ from treeslam.tum import write_tum
 
 log = logging.getLogger(__name__)
 
-TREES_CSV_COLUMNS = ("tree_id", "x", "y", "z_ground", "dbh_m", "dbh_sigma_m", "status", "n_observations", "updated_at")
-
-
 def write_ply(path: str | Path, points: np.ndarray) -> None:
     """Binary little-endian PLY with float32 x, y, z."""
     points = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
@@ -46,19 +43,11 @@ def read_ply_points(path: str | Path) -> np.ndarray:
     return np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
 
 
-def write_trees_csv(path: str | Path, trees) -> None:
-    """Trees as CSV: the DBH library's writer when it has one, else the ``TreeRecord`` columns."""
-    try:
-        from dbh.io import write_trees_csv as dbh_write  # type: ignore[import-not-found]
-    except ImportError:
-        dbh_write = None
-    if dbh_write is not None:
-        dbh_write(path, trees)
-        return
-    with open(path, "w") as f:
-        f.write(",".join(TREES_CSV_COLUMNS) + "\n")
-        for t in trees:
-            f.write(f"{t.tree_id},{t.x:.4f},{t.y:.4f},{t.z_ground:.4f},{t.dbh_m:.4f},{t.dbh_sigma_m:.4f},{t.status},{t.n_observations},{t.updated_at:.6f}\n")
+def write_trees_csv(path: str | Path, result: MapResult) -> None:
+    """``trees.csv`` in the DBH library's format (``dbh.io``), with the pipeline's tree ids and observation counts."""
+    from dbh.io import write_trees_csv as write_dbh_trees
+
+    write_dbh_trees(path, list(result.tree_estimates), extra_columns=["n_observations"])
 
 
 def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None = None) -> None:
@@ -66,7 +55,7 @@ def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None
     out = Path(out)
     write_tum(out / "trajectory.tum", result.stamps, result.poses)
     write_ply(out / "map.ply", result.map_points)
-    write_trees_csv(out / "trees.csv", result.trees)
+    write_trees_csv(out / "trees.csv", result)
     dump_config(config, out)
     summary = {"complete": bool(result.complete), "mode": config.slam.mode, **{k: v for k, v in result.stats.items()}}
     if extra:

@@ -125,13 +125,14 @@ class MotionPrior:
         omega, vel = self._rates(grid)
         dt = np.diff(grid)
         steps = _so3_exp(omega * dt[:, None])
+        halves = _so3_exp(0.5 * omega * dt[:, None])  # midpoint rule: second-order accurate on arcs
         poses = np.zeros((len(grid), 4, 4))
         poses[:, 3, 3] = 1.0
         R = np.eye(3)
         p = np.zeros(3)
         poses[0, :3, :3] = R
         for k in range(len(dt)):  # a few dozen steps per interval, not per point
-            p = p + R @ (vel[k] * dt[k])
+            p = p + R @ (halves[k] @ (vel[k] * dt[k]))
             R = R @ steps[k]
             poses[k + 1, :3, :3] = R
             poses[k + 1, :3, 3] = p

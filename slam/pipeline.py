@@ -58,6 +58,8 @@ class MapResult:
     trees: list[TreeRecord]
     stats: dict
     complete: bool = True
+    tree_estimates: list = field(default_factory=list)
+    """The DBH library's full per-tree results (``dbh.estimate.TreeDbh``), what ``trees.csv`` holds."""
 
 
 class Pipeline:
@@ -69,7 +71,7 @@ class Pipeline:
         slam = config.slam
         self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3])
         self.backend = make_backend(config, self.extrinsics)
-        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_lru_scans)
+        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans)
         self.map = VoxelMap(slam.map_voxel)
         self._keep_clouds = slam.mode != "icp"
         self._clouds: list[tuple[float, np.ndarray]] = []  # graph mode: per-scan map clouds (base frame) to rebuild from
@@ -151,7 +153,8 @@ class Pipeline:
                 self.counters[f"fallback_{reg.reason}"] += 1
         if status == "ok":
             self.counters["registered"] += 1
-            self.local_map.insert(source, T)
+            source_points = np.asarray(source.points())[:, :3]
+            self.local_map.insert(transform_points(T, source_points), T[:3, 3])
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = cloud_base[ranges <= slam.map_max_range]
                 if self._keep_clouds:
@@ -165,7 +168,7 @@ class Pipeline:
             stamp=stamp,
             T_world_base=T,
             information=information,
-            cloud_base=np.asarray(source.points())[:, :3].astype(np.float32),
+            cloud_base=np.asarray(source.points())[:, :3].astype(np.float32),  # the downsampled registration cloud
             T_prev_curr=T_prev_curr,
             status=status,
             reason=reason,
@@ -182,7 +185,7 @@ class Pipeline:
     def stats(self) -> dict[str, int | float]:
         """Counters: scans, registered, fallbacks (and by reason), skipped (and by reason), map size, back-end counters."""
         out: dict[str, int | float] = {k: int(v) for k, v in self.counters.items()}
-        for key in ("scans", "registered", "fallbacks", "skipped"):
+        for key in ("scans", "registered", "fallbacks", "skipped", "imu", "odom"):
             out.setdefault(key, 0)
         out["local_map_voxels"] = len(self.local_map)
         out.update({k: v for k, v in self.backend.stats().items()})
@@ -209,10 +212,11 @@ class Pipeline:
         stamps, poses = self.backend.trajectory()
         map_points = self.map_points({float(s): p for s, p in zip(stamps, poses)}, on_progress)
         trees: list[TreeRecord] = []
+        estimates: list = []
         if estimate_trees and len(map_points):
-            trees = trees_on_map(map_points, self.config, landmarks=self.backend.trees())
+            trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees())
         self._trees = trees
         stats = self.stats()
         stats["map_points"] = int(len(map_points))
         stats["trees"] = len(trees)
-        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete)
+        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete, estimates)

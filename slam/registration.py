@@ -1,4 +1,4 @@
-"""Scan-to-local-map registration (small_gicp VGICP) with degeneracy and divergence checks.
+"""Scan-to-local-map registration (small_gicp GICP) with degeneracy and divergence checks.
 
 Chosen over open3d point-to-plane by ``bench/frontend_registration.py``.
 The information matrix handed to the factor graph is the GICP Hessian at
@@ -57,10 +57,13 @@ def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig
     """
     import small_gicp
 
+    target, tree = local_map.target
     result = small_gicp.align(
-        local_map.target,
+        target,
         source,
+        tree,
         np.asarray(T_predicted, float),
+        registration_type="GICP",
         max_correspondence_distance=config.max_correspondence_distance,
         num_threads=num_threads,
         max_iterations=config.max_iterations,

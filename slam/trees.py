@@ -1,19 +1,15 @@
-"""Trees on a finished map, through the DBH engineer's library (``dbh``).
+"""Trees on a finished map, through the DBH library (``dbh``).
 
-Automatic trunk segmentation and the default DBH method run on the map; when
+Automatic trunk segmentation and the configured DBH method run on the map; when
 the back end has landmarks (graph mode), each tree keeps the id and
 observation count of the nearest landmark within ``LANDMARK_MATCH_M``.
 """
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from slam.types import TreeRecord
-
-log = logging.getLogger(__name__)
 
 #: A map tree takes a landmark's id when their stems are closer than this, metres.
 LANDMARK_MATCH_M = 0.5
@@ -41,12 +37,25 @@ def _keep_landmark_ids(trees: list[TreeRecord], landmarks: list[TreeRecord]) -> 
     return out
 
 
-def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | None = None) -> list[TreeRecord]:
-    """DBH library results on the map (automatic segmentation), keeping landmark ids where they exist."""
-    try:
-        from dbh.api import trees_from_map  # type: ignore[import-not-found]
-    except ImportError:
-        log.warning("the DBH library (dbh.api.trees_from_map) is not available: no trees estimated")
-        return []
-    trees = trees_from_map(np.asarray(map_points, np.float32), config.dbh)
-    return _keep_landmark_ids(list(trees), landmarks or [])
+def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | None = None) -> tuple[list[TreeRecord], list]:
+    """DBH library results on the map: ground model, automatic trunk detection, the default DBH method.
+
+    Returns the trees as ``TreeRecord`` (what the service publishes) and as the library's ``TreeDbh``
+    (what ``trees.csv`` holds), both with the landmark ids (graph mode) where a landmark matches.
+    """
+    from dataclasses import replace
+
+    from dbh.estimate import estimate_trees
+    from dbh.ground import build_dtm
+    from dbh.segment import boxes_from_detections, detect_trunks
+
+    points = np.asarray(map_points, np.float32)
+    ground = build_dtm(points, config.dbh.ground)
+    boxes = boxes_from_detections(detect_trunks(points, ground, config.dbh))
+    if not boxes:
+        return [], []
+    estimates = estimate_trees(points, boxes, ground, config.dbh)
+    records = [TreeRecord(int(e.tree_id), float(e.x), float(e.y), float(e.z_ground), float(e.dbh_m), float(e.dbh_sigma_m), str(e.status)) for e in estimates]
+    records = _keep_landmark_ids(records, landmarks or [])
+    estimates = [replace(e, tree_id=r.tree_id, extra={**e.extra, "n_observations": r.n_observations}) for e, r in zip(estimates, records)]
+    return records, estimates

@@ -139,10 +139,11 @@ def test_ros2_cdr_on_ros_keys_is_ingested_and_bad_input_is_counted(live):
     pub.put(keys["lidar"], cloud_cdr(201.0, 0.0, n_per_tree=3000))  # about 580 kB > 400 kB limit
     pub.put(keys["imu"], imu_cdr(last_imu))  # duplicate of the last IMU sample
     pub.put(keys["imu"], imu_cdr(50.0))  # backwards in time
-    pub.put(keys["lidar"], cloud_cdr(100.0, 0.0))  # a scan stamp seen before
+    pub.put(keys["lidar"], cloud_cdr(100.0 + 0.1 * (n_scans - 1), 0.0))  # the last scan again
+    pub.put(keys["lidar"], cloud_cdr(100.0, 0.0))  # an older scan
     pub.put(keys["lidar"], cloud_cdr(202.0, 0.0, nan_rows=10**6))  # nothing but NaN
-    expected = {"decode_error_imu": 1, "decode_error_lidar": 1, "oversized_lidar": 1, "duplicate_imu": 1, "backwards_imu": 1, "duplicate_lidar": 1, "empty_lidar": 1}
-    assert _wait(lambda: all(core.status()["rejected"].get(k, 0) >= v for k, v in expected.items())), (core.status()["rejected"], core.status()["handled"])
+    expected = {"decode_error_imu": 1, "decode_error_lidar": 1, "oversized_lidar": 1, "duplicate_imu": 1, "backwards_imu": 1, "duplicate_lidar": 1, "backwards_lidar": 1, "empty_lidar": 1}
+    assert _wait(lambda: all(core.status()["rejected"].get(k, 0) >= v for k, v in expected.items())), json.dumps(core.status()["rejected"])
     rejected = core.status()["rejected"]
     assert {k: rejected.get(k, 0) for k in expected} == expected
 

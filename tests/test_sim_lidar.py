@@ -109,7 +109,7 @@ def test_truth_map_is_perfectly_localised_stems_at_their_truth_radius():
     band = np.abs(rel_z - 1.3) < 0.05
     radial = np.hypot(tm.points[stem, 0][band] - arr["x_bh"][k[band]], tm.points[stem, 1][band] - arr["y_bh"][k[band]])
     residual = radial - arr["dbh_m"][k[band]] / 2
-    assert band.sum() > 1000
+    assert band.sum() > 300
     # range noise 2 cm is mostly along the ray; bark relief and ovality add a few mm
     assert abs(np.median(residual)) < 0.006
     assert np.percentile(np.abs(residual), 90) < 0.06

@@ -72,6 +72,10 @@ app.command("map")(slam_cli.map_command)
 app.command("serve")(service_cli.serve)
 app.command("replay")(service_cli.replay)
 app.command("trees")(service_cli.trees)
+from dbh import cli as dbh_cli  # noqa: E402
+
+app.command("dbh")(dbh_cli.dbh)
+app.command("evaluate-dbh")(dbh_cli.evaluate_dbh)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,6 +20,7 @@ from typing import Any
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
+from scipy.spatial.transform import Rotation
 
 from slam.frame import Frame, FrameResult
 from slam.graph.config import GraphConfig
@@ -123,6 +124,7 @@ class GraphBackend:
         self._imu_disabled_reason = ""
         self._last_loop_kf = -10**9
         self._roll_pitch_anchored = False
+        self._x0_initial = np.eye(4)
 
     # --- sensor input ---------------------------------------------------------------------------
     def add_imu(self, sample: ImuSample) -> None:
@@ -178,7 +180,8 @@ class GraphBackend:
         values = gtsam.Values()
         use_imu = cfg.use_imu and not self._imu_disabled_reason
         if k == 0:
-            guess = T_front
+            guess = self._gravity_aligned(T_front, stamp) if cfg.use_imu else T_front
+            self._x0_initial = guess
             sigmas = np.r_[0.1, 0.1, 1e-3, 1e-3, 1e-3, 1e-3] if cfg.use_imu else np.full(6, 1e-3)
             graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(guess), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
             values.insert(X(0), pose3_from_matrix(guess))
@@ -268,7 +271,7 @@ class GraphBackend:
                 self.counters["imu_factors"] += 1
             elif not self.counters["imu_factors"] and not self._roll_pitch_anchored:
                 # the first pose's roll and pitch were left to the IMU's gravity: with no IMU factor yet, pin them
-                graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(self._kf_front[0]), self.noise.prior_pose()))
+                graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(self._x0_initial), self.noise.prior_pose()))
                 self._roll_pitch_anchored = True
             if not added:
                 graph.add(gtsam.BetweenFactorVector(V(prev), V(k), np.zeros(3), self.noise.velocity_between(dt)))
@@ -282,6 +285,36 @@ class GraphBackend:
             graph.add(between_pose_factor(X(prev), X(k), rel_front, self.noise.fallback_between()))
         values.insert(X(k), pose3_from_matrix(guess))
         return guess
+
+    def _gravity_aligned(self, T_front: np.ndarray, stamp: float) -> np.ndarray:
+        """The first pose with roll and pitch from the accelerometer (gravity), yaw and position from the front end.
+
+        The front end starts in the odometry frame, which is not level on a slope; the IMU factors need a
+        gravity-aligned world. A reading that points down means a wrong IMU extrinsic: the IMU is disabled.
+        """
+        force = self.imu.mean_specific_force(stamp - 0.5, stamp)
+        if force is None:
+            return T_front
+        T_base_imu = self.imu.params.getBodyPSensor().matrix()
+        up_base = T_base_imu[:3, :3] @ force
+        g = self.config.imu.gravity
+        if not 0.7 * g < np.linalg.norm(up_base) < 1.3 * g:
+            self._skip("imu", "gravity_check_inconclusive")
+            return T_front
+        up_world = T_front[:3, :3] @ (up_base / np.linalg.norm(up_base))
+        if up_world[2] < np.cos(np.radians(45.0)):
+            self._imu_disabled_reason = "gravity_not_up_check_imu_extrinsic"
+            log.warning("the IMU's gravity points %.0f deg away from up in the base frame: wrong IMU extrinsic? "
+                        "IMU factors are not added", np.degrees(np.arccos(np.clip(up_world[2], -1, 1))))
+            return T_front
+        axis = np.cross(up_world, [0.0, 0.0, 1.0])
+        angle = np.arctan2(np.linalg.norm(axis), up_world[2])
+        if np.linalg.norm(axis) < 1e-12:
+            return T_front
+        tilt = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+        out = T_front.copy()
+        out[:3, :3] = tilt @ T_front[:3, :3]
+        return out
 
     def _imu_consistent(self, pose_pred: np.ndarray, guess: np.ndarray, dt: float) -> bool:
         """IMU prediction against the lidar/wheel guess; a run of misfits disables the IMU (wrong extrinsic, bad driver)."""

@@ -37,8 +37,8 @@ class ImuNoiseConfig(StrictModel):
     """Gyroscope bias random walk, rad/s^2/sqrt(Hz)."""
     integration_sigma: float = Field(1e-4, gt=0)
     """Position integration uncertainty of the preintegration, m/sqrt(Hz)."""
-    gravity: float = Field(9.81, gt=9.7, le=9.9)
-    """Magnitude of gravity, m/s^2 (world z up)."""
+    gravity: float = Field(9.80665, gt=9.7, le=9.9)
+    """Magnitude of gravity, m/s^2 (world z up; standard gravity, as the simulator uses)."""
     max_gap_s: float = Field(0.1, gt=0)
     """A gap between IMU samples longer than this makes the IMU factor of that interval skipped, seconds."""
     initial_bias_accel_sigma: float = Field(0.1, gt=0)

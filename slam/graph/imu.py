@@ -55,6 +55,14 @@ class ImuBuffer:
         self._accel.append(accel)
         return True
 
+    def mean_specific_force(self, t0: float, t1: float) -> np.ndarray | None:
+        """Mean accelerometer reading (3,) m/s^2 in the IMU frame over ``[t0, t1]``, None without samples."""
+        lo = bisect.bisect_left(self._stamps, t0)
+        hi = bisect.bisect_right(self._stamps, t1)
+        if hi <= lo:
+            return None
+        return np.mean(np.asarray(self._accel[lo:hi]), axis=0)
+
     def integrate(self, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias) -> Preintegration:
         """Preintegrate ``[t0, t1]`` (s) with the bias estimate ``bias``, then drop samples no longer needed."""
         stamps = self._stamps
