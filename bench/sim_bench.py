@@ -40,12 +40,13 @@ def bench_scan(n_scans: int) -> None:
           f"built with its scene in {time.perf_counter() - t0:.2f} s")
     for k in range(5):  # warm-up
         sim.scan(k, with_world=False)
-    sweep, raw, encode, points = [], [], [], []
+    sweep, sweep_cpu, raw, raw_cpu, encode, points = [], [], [], [], [], []
     ts = typestore("ros1")
     for k in range(5, 5 + n_scans):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         scan, _ = sim.scan(k, with_world=False)
         sweep.append(time.perf_counter() - t)
+        sweep_cpu.append(time.process_time() - c)
         points.append(len(scan))
         # the peer: the same rays cast by open3d alone
         poses = sim.lidar.firing_poses(sim.trajectory, k * sim.lidar.period)
@@ -53,9 +54,10 @@ def bench_scan(n_scans: int) -> None:
         rays = np.empty(dirs.shape[:2] + (6,), np.float32)
         rays[..., :3], rays[..., 3:] = poses[:, None, :3, 3], dirs
         tensor = o3d.core.Tensor(rays.reshape(-1, 6))
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         sim.forest.scene.cast_rays(tensor)
         raw.append(time.perf_counter() - t)
+        raw_cpu.append(time.process_time() - c)
         t = time.perf_counter()
         ts.serialize_ros1(scan_to_ros(scan, ts, "velodyne"), POINTCLOUD2)
         encode.append(time.perf_counter() - t)
@@ -64,13 +66,17 @@ def bench_scan(n_scans: int) -> None:
     odom = simulate_odometry(sim.trajectory, sim.config.sim.odom, np.random.default_rng(0))
     imu_odom_per_scan = (time.perf_counter() - t) / sim.n_scans
     total = np.asarray(sweep) + imu_odom_per_scan
+    total_cpu = np.asarray(sweep_cpu) + imu_odom_per_scan
     print(f"scans: {n_scans}, {int(np.median(points))} returns per scan (median) of {sim.lidar.n_rays} rays, "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     print(f"sweep (pose, ray cast, noise)      {_stats(sweep)}")
     print(f"imu {len(imu.t)} + odom {len(odom.t)} samples, per scan  {1000 * imu_odom_per_scan:6.3f} ms (amortised)")
-    print(f"scan with its IMU and odometry     {_stats(list(total))}   target <= 20 ms")
-    print(f"peer: bare open3d cast_rays        {_stats(raw)}")
-    print(f"ratio sweep / bare cast_rays       {np.median(sweep) / np.median(raw):6.2f}x (median)")
+    print(f"scan with its IMU and odometry     {_stats(list(total))}   wall, target <= 20 ms")
+    print(f"                                   {_stats(list(total_cpu))}   CPU time of all threads")
+    print(f"peer: bare open3d cast_rays        {_stats(raw)}   wall")
+    print(f"                                   {_stats(raw_cpu)}   CPU")
+    print(f"ratio sweep / bare cast_rays       {np.median(sweep) / np.median(raw):6.2f}x wall, "
+          f"{np.median(sweep_cpu) / np.median(raw_cpu):6.2f}x CPU (medians)")
     print(f"PointCloud2 encode + ROS1 serialise {_stats(encode)}")
 
 
@@ -79,14 +85,15 @@ def bench_loop(seconds: float, fmt: str) -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="sim_bench_"))
     try:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         summary = write_run(tmp / "run", make_config(site="mature", trajectory="loop", duration_s=seconds, seed=1), fmt=fmt)
-        wall = time.perf_counter() - t
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
         size = sum(p.stat().st_size for p in (tmp / "run").rglob("*") if p.is_file())
         print(f"mature loop {seconds:.0f} s ({fmt}): {summary.n_scans} scans, {summary.n_imu} imu, {summary.n_odom} odom, "
               f"{summary.n_points / 1e6:.1f} M points, {size / 1e9:.2f} GB")
         print(f"simulated and written in {wall:6.1f} s  ({1000 * wall / summary.n_scans:5.1f} ms per scan, "
               f"{summary.n_scans / wall:5.1f} scans/s, {seconds / wall:4.2f}x real time)   target <= 120 s")
+        print(f"CPU time {cpu:6.1f} s, load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -92,12 +92,15 @@ class DbhConfig(StrictModel):
     """Levenberg-Marquardt iterations of the cylinder fit."""
     min_points_per_cylinder: int = Field(8, ge=5)
     """A sub-slice with fewer points (or RANSAC inliers) gives no cylinder."""
-    max_points_per_cylinder: int = Field(800, ge=20)
+    max_points_per_cylinder: int = Field(400, ge=20)
     """Sub-slices with more points are thinned (seeded) to this many: bounds the batched fits' memory."""
     max_dbh_m: float = Field(2.0, gt=0.0)
     """Largest plausible diameter, metres: larger fits are rejected as failed."""
     min_cylinder_share: float = Field(0.5, ge=0.0, le=1.0)
     """Share of the n_cyls sub-slices that must give a plausible cylinder for a DBH (else fit_failed)."""
+    model_error_ratio: float = Field(0.3, ge=0.0)
+    """Systematic part of dbh_sigma_m as a fraction of the cylinders' RMS residual: a fitted circle runs through
+    the middle of the bark's roughness, a tape around its ridges; calibrated on simulated maps (docs/dbh-methods.md)."""
     max_tilt_deg: float = Field(35.0, gt=0.0, le=90.0)
     """A cylinder whose axis leans more than this from the vertical is rejected (a branch, not a stem), degrees."""
     max_cylinder_spread: float = Field(0.25, gt=0.0)

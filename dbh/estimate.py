@@ -160,7 +160,8 @@ def select_slices(
     return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason)
 
 
-def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str) -> tuple[np.ndarray, np.ndarray]:
+def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str, rms: np.ndarray | None = None,
+          model_error_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """DBH (T,) and its standard error (T,) from sub-slice diameters (T, C).
 
     The standard error combines the spread of the sub-slice diameters (their
@@ -168,6 +169,9 @@ def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str
     own standard errors (root mean square over sqrt(k), same factor): the
     first sees taper, bark and occlusion differences between sub-slices, the
     second the noise inside each fit, and the only one available when k = 1.
+    A systematic term that voting does not average away is added:
+    ``model_error_ratio`` x the median RMS residual (a least-squares circle
+    runs through the middle of the bark's roughness, a tape around its ridges).
     """
     d = np.where(ok, diameters, np.nan)
     s = np.where(ok, sigmas, np.nan)
@@ -182,6 +186,9 @@ def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str
         spread = np.nan_to_num(spread)
         formal = np.sqrt(np.nanmean(s * s, axis=1))
         sigma = factor * np.sqrt((spread**2 + formal**2) / np.maximum(k, 1))
+        if rms is not None and model_error_ratio > 0:
+            systematic = model_error_ratio * np.nanmedian(np.where(ok, rms, np.nan), axis=1)
+            sigma = np.sqrt(sigma**2 + np.nan_to_num(systematic) ** 2)
     return np.where(k > 0, dbh, np.nan), np.where(k > 0, sigma, np.nan)
 
 
@@ -289,7 +296,7 @@ def fit_slices(
     d2 = diameters.reshape(T, C)
     s2 = sigmas.reshape(T, C)
     ok2 = ok.reshape(T, C)
-    dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting)
+    dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting, rms.reshape(T, C), config.model_error_ratio)
     results = []
     for t in range(T):
         tid = int(slices.tree_ids[t])

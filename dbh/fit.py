@@ -518,6 +518,9 @@ def fit_cylinders_nls(
         rho = np.where(better[:, None], rho_new, rho)
         d = np.where(better[:, None], d_new, d)
         lam = np.where(better, lam / 3.0, lam * 4.0)
+        # converged everywhere: steps below a micrometre and a micro-radian
+        if np.all(~better | (np.abs(step).max(axis=1) < 1e-7)) and np.all(lam < 1e6):
+            break
 
     # keep the axis pointing up and the axis point at the set's mean height along the axis
     a = a * np.where(a[:, 2:3] < 0, -1.0, 1.0)

@@ -109,6 +109,7 @@ class ServiceCore:
         self._last_checkpoint = time.monotonic()
         self._last_live_trees = time.monotonic()
         self._scans_since_live_trees = 0
+        self._live_trees_cost = 0.0
         self._last_stamp = 0.0
         self._scans_since_checkpoint = 0
         self._lock = threading.Lock()
@@ -174,17 +175,29 @@ class ServiceCore:
             listener.on_pose(pose)
 
     def _live_trees_due(self) -> bool:
+        """icp mode with someone listening: the interval has passed since the last refresh ended.
+
+        The wait is at least 4x the last refresh's duration, so tree estimation never takes more
+        than a fifth of the worker's time however large the map grows.
+        """
         interval = self.service.live_trees_interval_s
-        if not interval or self.config.slam.mode == "graph" or not self._scans_since_live_trees:
+        if not interval or not self.listeners or self.config.slam.mode == "graph" or not self._scans_since_live_trees:
             return False
-        return time.monotonic() - self._last_live_trees >= interval
+        return time.monotonic() - self._last_live_trees >= max(interval, 4.0 * self._live_trees_cost)
 
     def refresh_trees_from_map(self) -> list[dict]:
         """icp mode: DBH on the map so far; publish new or changed trees (ids kept by nearest stem)."""
+        start = time.monotonic()
+        try:
+            return self._refresh_trees_from_map()
+        finally:
+            self._last_live_trees = time.monotonic()
+            self._live_trees_cost = self._last_live_trees - start
+            self._scans_since_live_trees = 0
+
+    def _refresh_trees_from_map(self) -> list[dict]:
         from slam.trees import trees_on_map
 
-        self._last_live_trees = time.monotonic()
-        self._scans_since_live_trees = 0
         current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
         points = self.pipeline.map_points()
         if not len(points):
@@ -196,16 +209,19 @@ class ServiceCore:
         changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
         return self.publish_trees(changed)
 
-    def publish_final_trees(self, trees: list[TreeRecord]) -> list[dict]:
+    def publish_final_trees(self, trees: list[TreeRecord]) -> list[TreeRecord]:
         """The ``MapResult`` trees of a finished run: ids matched to the published ones by nearest stem
-        (graph mode already keeps landmark ids), then published where they changed."""
+        (graph mode already keeps landmark ids), published where they changed; returns them with the
+        ids the service published (what ``trees.csv`` must show too)."""
         from slam.trees import _keep_landmark_ids  # the front end's nearest-stem id matching
 
         current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
-        if self.config.slam.mode != "graph" and current:
-            trees = _keep_landmark_ids(list(trees), current)
+        trees = list(trees)
+        if self.config.slam.mode != "graph" and current and trees:
+            trees = _keep_landmark_ids(trees, current)
         changed = [t for t in trees if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
-        return self.publish_trees(changed)
+        self.publish_trees(changed)
+        return self._records(trees)
 
     def _maybe_checkpoint(self, force: bool = False) -> None:
         if self.state is None:
@@ -268,6 +284,8 @@ class ServiceCore:
             "handled": {k: int(counters.get(f"handled_{k}", 0)) for k in ("lidar", "imu", "odom")},
             "dropped_scans": int(counters.get("dropped_scans", 0)),
             "rejected": rejected,
+            "errors": {k: int(v) for k, v in counters.items() if k.startswith(("pipeline_errors_", "callback_errors"))},
+            "scans_without_full_inertial": int(counters.get("scans_without_full_inertial", 0)),
             "nan_points_dropped": int(counters.get("nan_points_dropped", 0)),
             "trees": len(self.store.snapshot()),
             "tree_seq": self.store.seq,

@@ -120,7 +120,7 @@ def replay_events(
         finally:
             core.stop(timeout=None)
         map_result = pipeline.finish(on_finish_progress)
-        core.publish_final_trees(list(map_result.trees))
+        map_result = _with_tree_ids(map_result, core.publish_final_trees(list(map_result.trees)))
         status = core.status()
     finally:
         if node is not None:
@@ -129,6 +129,17 @@ def replay_events(
     if out is not None:
         write_replay_outputs(result, config, out)
     return result
+
+
+def _with_tree_ids(map_result, trees: list):
+    """The ``MapResult`` with the service's tree ids in ``trees`` and in the DBH estimates (``trees.csv``)."""
+    from dataclasses import replace
+
+    estimates = list(getattr(map_result, "tree_estimates", []))
+    if len(estimates) == len(trees):
+        estimates = [replace(e, tree_id=t.tree_id) for e, t in zip(estimates, trees)]
+        return replace(map_result, trees=trees, tree_estimates=estimates)
+    return replace(map_result, trees=trees)
 
 
 def replay_bag(bag_path: str | Path, config, out_dir: str | Path | None = None, **kwargs) -> ReplayResult:

@@ -103,17 +103,18 @@ def truth_map(
 
 
 def simulate_events(
-    site: str = "mature",
-    trajectory: str = "loop",
-    speed: float = 0.5,
-    seed: int = 1,
+    site: str | None = None,
+    trajectory: str | None = None,
+    speed: float | None = None,
+    seed: int | None = None,
     duration: float | None = None,
     scan_stride: int = 1,
     config=None,
 ) -> Iterator[tuple[str, float, Any]]:
     """Time-ordered ``("scan" | "imu" | "odom", t, msg)`` of a run, without writing a bag.
 
-    ``config`` (a ``TreeslamConfig``) sets sensors and noise models; the other
-    arguments override its ``sim`` section. See ``Simulation.events``.
+    ``config`` (a ``TreeslamConfig``, defaults if None) sets sensors and noise
+    models; the other arguments, when given, override its ``sim`` section
+    (defaults: mature, loop, 0.5 m/s, seed 1, one lap). See ``Simulation.events``.
     """
     return _simulation(site, trajectory, speed, seed, duration, config).events(scan_stride)

@@ -56,7 +56,8 @@ class Hdl32:
         self.firing_times = np.arange(self.n_firings) * (self.period / self.n_firings)
         self.point_times = np.repeat(self.firing_times[:, None], N_LASERS, axis=1).astype(np.float32)
         self.rings = np.broadcast_to(np.arange(N_LASERS, dtype=np.uint16), (self.n_firings, N_LASERS))
-        self._flat_directions32 = self.directions.reshape(-1, 3).astype(np.float32)
+        self._directions32 = self.directions.astype(np.float32)
+        self._flat_directions32 = self._directions32.reshape(-1, 3)
         self._flat_times = self.point_times.reshape(-1)
         self._flat_rings = np.ascontiguousarray(self.rings.reshape(-1))
 
@@ -64,12 +65,13 @@ class Hdl32:
     def n_rays(self) -> int:
         return self.n_firings * N_LASERS
 
-    def firing_poses(self, trajectory, t_start: float, knot_every: int = 10) -> np.ndarray:
+    def firing_poses(self, trajectory, t_start: float, knot_every: int = 50) -> np.ndarray:
         """T_world_lidar (F,4,4) of every firing of the sweep starting at ``t_start``.
 
-        The trajectory is evaluated every ``knot_every`` firings (0.44 ms) and
-        interpolated linearly in between: the error is below a micrometre and a
-        microradian at 1 m/s, and it is 10x cheaper than evaluating every firing.
+        The trajectory is evaluated every ``knot_every`` firings (2.2 ms) and
+        interpolated linearly in between: at 1 m/s and 0.5 m/s^2 of lateral
+        acceleration the error is a*dt^2/8 = 0.3 um, far below the 2 cm range
+        noise, and it is 50x cheaper than evaluating every firing.
         """
         knots = np.arange(0, self.n_firings + knot_every, knot_every)
         knot_poses = trajectory.sensor_poses(t_start + knots * (self.period / self.n_firings), self.T_base_lidar)
@@ -87,10 +89,9 @@ class Hdl32:
         import open3d as o3d
 
         poses = self.firing_poses(trajectory, t_start)  # (F,4,4) T_world_lidar
-        dirs_world = np.matmul(self.directions, np.swapaxes(poses[:, :3, :3], 1, 2))  # (F,32,3)
-        rays = np.empty(dirs_world.shape[:2] + (6,), np.float32)
+        rays = np.empty((self.n_firings, N_LASERS, 6), np.float32)
         rays[..., :3] = poses[:, None, :3, 3]
-        rays[..., 3:] = dirs_world
+        np.matmul(self._directions32, np.swapaxes(poses[:, :3, :3], 1, 2).astype(np.float32), out=rays[..., 3:])
         rays = rays.reshape(-1, 6)
         hit = forest.scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = hit["t_hit"].numpy()
@@ -100,7 +101,8 @@ class Hdl32:
 
         m = self.model
         valid = np.flatnonzero(np.isfinite(t_hit) & (t_hit >= m.min_range_m) & (t_hit <= m.max_range_m))
-        cos_incidence = np.abs(np.einsum("ij,ij->i", normals[valid], rays[valid, 3:]))
+        # 1-D selections and np.take: row fancy-indexing of (N,3) arrays is several times slower
+        cos_incidence = np.abs(np.einsum("ij,ij->i", normals, rays[:, 3:]))[valid]
         lost = rng.random(len(valid), np.float32) < m.dropout_probability * (1.0 + (cos_incidence < 0.2))
         idx = valid[~lost]
         cos_incidence = cos_incidence[~lost]
@@ -114,11 +116,14 @@ class Hdl32:
         intensity = 255.0 * reflect * (0.3 + 0.7 * cos_incidence) + rng.standard_normal(len(idx), np.float32) * np.float32(3.0)
         np.clip(intensity, 0.0, 255.0, out=intensity)
 
-        points = self._flat_directions32[idx] * measured[:, None]
+        points = np.take(self._flat_directions32, idx, axis=0)
+        points *= measured[:, None]
         world = None
         if with_world:
-            d_flat = dirs_world.reshape(-1, 3)
-            world = np.broadcast_to(poses[:, None, :3, 3], dirs_world.shape).reshape(-1, 3)[idx] + d_flat[idx] * measured[:, None].astype(np.float64)
+            firing = idx // N_LASERS
+            pose = np.take(poses, firing, axis=0)
+            dirs = np.einsum("nij,nj->ni", pose[:, :3, :3], np.take(self.directions.reshape(-1, 3), idx, axis=0))
+            world = pose[:, :3, 3] + dirs * measured[:, None].astype(np.float64)
         scan = Scan(
             stamp=float(stamp),
             points=points,

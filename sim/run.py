@@ -141,7 +141,9 @@ class RunSummary:
 
 def write_trees_csv(path: str | Path, trees) -> None:
     """``tree_id,species,x,y,z_ground,dbh_m,lean_deg`` (metres, degrees), one row per tree."""
-    lines = [",".join(("tree_id", "species", "x", "y", "z_ground", "dbh_m", "lean_deg"))]
+    from sim.forest import TreeTruth
+
+    lines = [",".join(TreeTruth.CSV_COLUMNS)]
     lines += [f"{t.tree_id},{t.species},{t.x:.4f},{t.y:.4f},{t.z_ground:.4f},{t.dbh_m:.4f},{t.lean_deg:.3f}" for t in trees]
     Path(path).write_text("\n".join(lines) + "\n")
 

@@ -45,6 +45,8 @@ class SlamConfig(StrictModel):
     """Largest allowed rotational disagreement between ICP and the odometry prediction, degrees."""
     max_condition_number: float = Field(1e5, gt=1)
     """Registration whose Hessian is worse conditioned than this (degenerate geometry) falls back to odometry."""
+    num_threads: int = Field(1, ge=1, le=64)
+    """Threads small_gicp may use for downsampling, covariances and registration (1: on a shared 2-core machine more threads only wait)."""
     map_update_every: int = Field(1, ge=1)
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
     map_max_range: float = Field(30.0, gt=1, le=300)

@@ -22,19 +22,22 @@ def deskew_points(points: np.ndarray, times: np.ndarray, grid: np.ndarray, grid_
     """Lidar-frame points (N,3) with times (N,) (absolute s, inside ``grid``) -> base frame at the reference time.
 
     ``grid`` (K,) and ``grid_poses`` (K,4,4) are base poses relative to the reference base frame.
+    Each point gets the pose of its ``TIME_BIN_S`` bin composed with the lidar extrinsic; the
+    transform is applied as twelve gathered multiply-adds (float32), not a per-point matrix stack.
     Returns float32 (N,3).
     """
     if len(points) == 0:
         return np.zeros((0, 3), np.float32)
-    in_base = transform_points(T_base_lidar, points.astype(np.float64))
     t0 = float(times.min())
-    bins = np.floor((times - t0) / TIME_BIN_S).astype(np.int64)
+    bins = np.floor((times - t0) / TIME_BIN_S).astype(np.int32)
     n_bins = int(bins.max()) + 1
     centers = t0 + (np.arange(n_bins) + 0.5) * TIME_BIN_S
-    used = np.unique(bins)
-    poses = np.zeros((n_bins, 4, 4))
-    poses[used] = interpolate_poses(grid, grid_poses, centers[used])
-    return transform_points(poses[bins], in_base).astype(np.float32)
+    poses = interpolate_poses(grid, grid_poses, centers) @ T_base_lidar  # (bins, 4, 4): lidar at t -> base at ref
+    M = poses[:, :3, :].reshape(n_bins, 12).astype(np.float32)[bins]  # (N, 12) row-major [R | t]
+    p = np.asarray(points, np.float32)
+    x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    out = M[:, 0:12:4] * x + M[:, 1:12:4] * y + M[:, 2:12:4] * z + M[:, 3:12:4]
+    return out
 
 
 def deskew_scan(points: np.ndarray, times: np.ndarray, stamp: float, motion: MotionPrior, T_base_lidar: np.ndarray) -> np.ndarray:

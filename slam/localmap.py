@@ -11,15 +11,22 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Voxel (m) of the occupancy check done before registration.
+OVERLAP_VOXEL_M = 1.0
 _KEY_BITS = 21
+#: Tiles of the output map are 2**TILE_SHIFT voxels a side (256 x 2 cm = 5.12 m).
+TILE_SHIFT = 8
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+def _pack(idx: np.ndarray) -> np.ndarray:
+    return (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     """Pack the integer voxel coordinates of points (N,3) into int64 keys (21 bits per axis)."""
     idx = np.floor(points / voxel).astype(np.int64) + _KEY_OFFSET
-    idx = np.clip(idx, 0, (1 << _KEY_BITS) - 1)
-    return (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
+    return _pack(np.clip(idx, 0, (1 << _KEY_BITS) - 1))
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -31,53 +38,89 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 class VoxelMap:
-    """Output map: one point per voxel, first come first kept; inserts are merged in amortised batches."""
+    """Output map: one point per voxel, first come first kept, in spatial tiles.
 
-    def __init__(self, voxel: float, merge_every_points: int = 500_000) -> None:
+    Points are grouped into tiles of ``TILE_VOXELS`` voxels a side; each tile keeps its sorted voxel
+    keys and points, and new points are merged into their tile only (when the tile has
+    ``merge_every_points`` pending), so an insertion costs what the tiles it touches hold, not the
+    whole map: the map can grow with the area for hours without insertion slowing down.
+    """
+
+    def __init__(self, voxel: float, merge_every_points: int = 20_000) -> None:
         self.voxel = voxel
         self.merge_every_points = merge_every_points
-        self._keys = np.zeros(0, np.int64)
-        self._points = np.zeros((0, 3), np.float32)
-        self._pending: list[np.ndarray] = []
-        self._pending_count = 0
+        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._pending_count: dict[int, int] = {}
 
     def insert(self, points_world: np.ndarray) -> None:
         """Add world-frame points (N,3); each voxel keeps the first point it received."""
         if len(points_world) == 0:
             return
-        self._pending.append(voxel_downsample(points_world, self.voxel))
-        self._pending_count += len(self._pending[-1])
-        if self._pending_count >= self.merge_every_points:
-            self._merge()
+        idx = np.floor(np.asarray(points_world) / self.voxel).astype(np.int64) + _KEY_OFFSET
+        idx = np.clip(idx, 0, (1 << _KEY_BITS) - 1)
+        keys = _pack(idx)
+        keys, first = np.unique(keys, return_index=True)
+        points = np.asarray(points_world, np.float32)[first]
+        tiles = _pack(idx[first] >> TILE_SHIFT)
+        order = np.argsort(tiles, kind="stable")
+        tiles, keys, points = tiles[order], keys[order], points[order]
+        bounds = np.flatnonzero(np.diff(tiles)) + 1
+        for start, stop in zip(np.r_[0, bounds], np.r_[bounds, len(tiles)]):  # a few dozen tiles per scan
+            tile = int(tiles[start])
+            self._pending.setdefault(tile, []).append((keys[start:stop], points[start:stop]))
+            self._pending_count[tile] = self._pending_count.get(tile, 0) + stop - start
+            if self._pending_count[tile] >= self.merge_every_points:
+                self._merge_tile(tile)
 
-    def _merge(self) -> None:
-        """Fold pending points in: O(pending log pending) for the new keys plus a linear merge of two sorted runs."""
-        if not self._pending:
+    def _merge_tile(self, tile: int) -> None:
+        """Fold a tile's pending points in: new keys by binary search, then a linear merge of two sorted runs."""
+        batches = self._pending.pop(tile, [])
+        self._pending_count.pop(tile, None)
+        if not batches:
             return
-        new = np.concatenate(self._pending)
-        self._pending, self._pending_count = [], 0
-        keys, first = np.unique(voxel_keys(new, self.voxel), return_index=True)
-        if len(self._keys):
-            pos = np.clip(np.searchsorted(self._keys, keys), 0, len(self._keys) - 1)
-            fresh = self._keys[pos] != keys
-            keys, first = keys[fresh], first[fresh]
-        all_keys = np.concatenate([self._keys, keys])
-        order = np.argsort(all_keys, kind="stable")  # two sorted runs: timsort merges them in linear time
-        self._keys = all_keys[order]
-        self._points = np.ascontiguousarray(np.concatenate([self._points, new[first]])[order])
+        new_keys = np.concatenate([b[0] for b in batches])
+        new_points = np.concatenate([b[1] for b in batches])
+        new_keys, first = np.unique(new_keys, return_index=True)  # earliest batch wins
+        new_points = new_points[first]
+        old_keys, old_points = self._tiles.get(tile, (np.zeros(0, np.int64), np.zeros((0, 3), np.float32)))
+        if len(old_keys):
+            pos = np.clip(np.searchsorted(old_keys, new_keys), 0, len(old_keys) - 1)
+            fresh = old_keys[pos] != new_keys
+            new_keys, new_points = new_keys[fresh], new_points[fresh]
+        keys = np.concatenate([old_keys, new_keys])
+        order = np.argsort(keys, kind="stable")  # two sorted runs: timsort merges them in linear time
+        self._tiles[tile] = (keys[order], np.concatenate([old_points, new_points])[order])
+
+    def _merge_all(self) -> None:
+        for tile in list(self._pending):
+            self._merge_tile(tile)
 
     def points(self) -> np.ndarray:
-        """All map points, float32 (M,3)."""
-        self._merge()
-        return self._points
+        """All map points, float32 (M,3), tile by tile."""
+        self._merge_all()
+        if not self._tiles:
+            return np.zeros((0, 3), np.float32)
+        return np.concatenate([self._tiles[t][1] for t in sorted(self._tiles)])
+
+    def crop(self, center: np.ndarray, radius: float) -> None:
+        """Drop every point farther than ``radius`` (m, horizontally) from ``center``."""
+        self._merge_all()
+        for tile, (keys, points) in list(self._tiles.items()):
+            keep = np.linalg.norm(points[:, :2] - np.asarray(center, float)[:2], axis=1) <= radius
+            if not keep.any():
+                del self._tiles[tile]
+            elif not keep.all():
+                self._tiles[tile] = (keys[keep], points[keep])
 
     def __len__(self) -> int:
-        self._merge()
-        return len(self._points)
+        self._merge_all()
+        return sum(len(k) for k, _ in self._tiles.values())
 
     @property
     def nbytes(self) -> int:
-        return int(self._points.nbytes + self._keys.nbytes + sum(p.nbytes for p in self._pending))
+        merged = sum(k.nbytes + p.nbytes for k, p in self._tiles.values())
+        return int(merged + 20 * sum(self._pending_count.values()))
 
 
 class LocalMap:
@@ -88,14 +131,16 @@ class LocalMap:
     latest pose, so memory is bounded by the area within that radius.
     """
 
-    def __init__(self, voxel: float, radius: float, rebuild_every: int = 5, num_neighbors: int = 10) -> None:
+    def __init__(self, voxel: float, radius: float, rebuild_every: int = 5, num_neighbors: int = 10, num_threads: int = 1) -> None:
         self.voxel = voxel
         self.radius = radius
         self.rebuild_every = rebuild_every
         self.num_neighbors = num_neighbors
-        self._points = VoxelMap(voxel, merge_every_points=1)
+        self.num_threads = num_threads
+        self._points = VoxelMap(voxel, merge_every_points=1 << 30)  # merged at each rebuild
         self._target = None
         self._tree = None
+        self._coarse_keys = np.zeros(0, np.int64)
         self._since_rebuild = 0
         self.inserted = 0
 
@@ -110,17 +155,23 @@ class LocalMap:
     def _rebuild(self, position: np.ndarray) -> None:
         import small_gicp
 
+        self._points.crop(position, self.radius)
         pts = self._points.points()
-        near = np.linalg.norm(pts[:, :2] - position[:2], axis=1) <= self.radius
-        if not near.all():
-            self._points = VoxelMap(self.voxel, merge_every_points=1)
-            self._points.insert(pts[near])
-            pts = self._points.points()
         cloud = small_gicp.PointCloud(pts.astype(np.float64))
         tree = small_gicp.KdTree(cloud)
-        small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.num_neighbors)
+        small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
         self._target, self._tree = cloud, tree
+        self._coarse_keys = np.unique(voxel_keys(pts, OVERLAP_VOXEL_M))
         self._since_rebuild = 0
+
+    def overlap(self, points_world: np.ndarray) -> float:
+        """Fraction of points that fall in an occupied ``OVERLAP_VOXEL_M`` voxel of the target (a cheap check
+        before ICP: a scan of somewhere else, or garbage, would make every nearest-neighbour search slow)."""
+        if len(points_world) == 0 or len(self._coarse_keys) == 0:
+            return 0.0
+        keys = voxel_keys(points_world, OVERLAP_VOXEL_M)
+        pos = np.clip(np.searchsorted(self._coarse_keys, keys), 0, len(self._coarse_keys) - 1)
+        return float(np.mean(self._coarse_keys[pos] == keys))
 
     @property
     def target(self):

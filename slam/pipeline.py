@@ -71,7 +71,7 @@ class Pipeline:
         slam = config.slam
         self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3])
         self.backend = make_backend(config, self.extrinsics)
-        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans)
+        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
         self.map = VoxelMap(slam.map_voxel)
         self._keep_clouds = slam.mode != "icp"
         self._clouds: list[tuple[float, np.ndarray]] = []  # graph mode: per-scan map clouds (base frame) to rebuild from
@@ -139,13 +139,13 @@ class Pipeline:
             cloud_base = deskew_scan(points, times, stamp, self.motion, self.extrinsics.T_base_lidar)
         else:
             cloud_base = transform_points(self.extrinsics.T_base_lidar, points.astype(np.float64)).astype(np.float32)
-        source = preprocess(cloud_base, slam.registration_voxel)
+        source = preprocess(cloud_base, slam.registration_voxel, slam.num_threads)
 
         status, reason, information = "ok", "", None
         if len(self.local_map) == 0:
             T = T_pred
         else:
-            reg = register_scan(self.local_map, source, T_pred, slam)
+            reg = register_scan(self.local_map, source, T_pred, slam, slam.num_threads)
             T, information = reg.T_world_base, reg.information
             if not reg.ok:
                 status, reason = "odometry_fallback", reg.reason

@@ -30,7 +30,7 @@ class Registration:
     """6x6 Hessian [rot, trans] at convergence; None when registration was rejected."""
     ok: bool
     reason: str
-    """Empty when ok; otherwise why it was rejected (``too_few_inliers``, ``jump``, ``degenerate``, ``not_converged``)."""
+    """Empty when ok; otherwise why it was rejected (``no_overlap``, ``too_few_inliers``, ``jump``, ``degenerate``, ``not_converged``, ``diverged``)."""
     inlier_fraction: float
     iterations: int
 
@@ -51,12 +51,18 @@ def rotation_angle(T: np.ndarray) -> float:
 def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig, num_threads: int = 1) -> Registration:
     """Register a preprocessed scan (base frame) against the local map starting from the prediction.
 
-    Rejections fall back to the prediction: fewer inliers than ``min_inlier_fraction``, no convergence,
+    Rejections fall back to the prediction: too little overlap with the local map at the predicted pose
+    (checked before ICP), fewer inliers than ``min_inlier_fraction``, no convergence,
     a pose farther from the prediction than ``max_jump_*`` allows, or a Hessian whose condition number
     exceeds ``max_condition_number`` (a corridor, a wall: a direction ICP cannot observe).
     """
     import small_gicp
 
+    from treeslam.geometry import transform_points
+
+    overlap = local_map.overlap(transform_points(np.asarray(T_predicted, float), np.asarray(source.points())[:, :3]))
+    if overlap < config.min_inlier_fraction:
+        return Registration(np.asarray(T_predicted, float), None, False, "no_overlap", overlap, 0)
     target, tree = local_map.target
     result = small_gicp.align(
         target,

@@ -67,7 +67,7 @@ def test_a_garbage_scan_falls_back_to_odometry_and_stays_out_of_the_maps(mature_
     pipeline, results = _run(events[:k])
     voxels_before, map_before = len(pipeline.local_map), len(pipeline.map)
     out = pipeline.handle_scan(events[k][1], garbage)
-    assert out.status == "odometry_fallback" and out.reason in {"too_few_inliers", "jump", "degenerate", "not_converged"}
+    assert out.status == "odometry_fallback" and out.reason in {"no_overlap", "too_few_inliers", "jump", "degenerate", "not_converged"}
     assert pipeline.stats()["fallbacks"] == 1
     assert len(pipeline.map) == map_before and len(pipeline.local_map) <= voxels_before + 0
     # the fallback pose is the odometry prediction: close to where the vehicle went

@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _start_service(config_path: Path, log_path: Path) -> subprocess.Popen:
     log = open(log_path, "ab")
     return subprocess.Popen(
-        [sys.executable, "-m", "treeslam.cli", "-v", "serve", "--config", str(config_path)],
+        [str(Path(sys.executable).with_name("treeslam")), "-v", "serve", "--config", str(config_path)],
         cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
     )
 

@@ -13,7 +13,7 @@ from service.schema import validate_payload
 from service.session import free_tcp_port, loopback_session, open_session
 from treeslam.errors import InputError, OutputExistsError
 
-DURATION_S = 4.0
+DURATION_S = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_subscriber_gets_tree_updates_during_a_replay(sim_bag, tmp_path):
     port = free_tcp_port()
     config = config.model_copy(deep=True)
     config.service.session = loopback_session(port)
-    config.service.live_trees_interval_s = 3.0
+    config.service.live_trees_interval_s = 1.0
     subscriber = open_session(loopback_session(connect=[port]))
     trees: list[dict] = []
     poses: list[dict] = []
@@ -55,12 +55,16 @@ def test_subscriber_gets_tree_updates_during_a_replay(sim_bag, tmp_path):
 
     status = result.status
     assert status["dropped_scans"] == 0 and status["handled"]["lidar"] == int(DURATION_S * 10)
+    assert status["errors"] == {} and status["rejected"] == {}
     # the same outputs as `treeslam map`
     for name in ("trajectory.tum", "map.ply", "trees.csv", "config.yaml", "summary.json", "service_status.json"):
         assert (tmp_path / "out" / name).is_file(), name
     final = {t.tree_id for t in result.map_result.trees}
     assert final, "the replay mapped no tree"
-    assert poses and all(p["seq"] == i + 1 for i, p in enumerate(poses[-5:], start=len(poses) - 5))
+    # the subscriber may join after the first poses; from then on nothing is missed, up to the last scan
+    pose_seqs = [p["seq"] for p in poses]
+    assert pose_seqs and pose_seqs == list(range(pose_seqs[0], pose_seqs[0] + len(pose_seqs)))
+    assert pose_seqs[-1] == status["handled"]["lidar"]
     with lock:
         got = list(trees)
     assert got, "no tree update reached the subscriber"
@@ -73,6 +77,12 @@ def test_subscriber_gets_tree_updates_during_a_replay(sim_bag, tmp_path):
     for record in result.map_result.trees:
         if np.isfinite(record.dbh_m):
             assert latest[record.tree_id]["dbh_m"] == pytest.approx(record.dbh_m)
+    # trees.csv shows the published ids
+    import csv
+
+    with open(tmp_path / "out" / "trees.csv") as f:
+        rows = [r for r in csv.DictReader(line for line in f if not line.startswith("#"))]
+    assert {int(r["tree_id"]) for r in rows} == final
 
 
 def test_replay_refuses_a_used_output_folder_and_a_missing_bag(sim_bag, tmp_path):

@@ -103,3 +103,19 @@ def test_seed_reproduces_the_run_exactly_and_another_seed_does_not(tmp_path, sim
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
     assert (tmp_path / "a" / "truth/trees.csv").read_bytes() != (tmp_path / "c" / "truth/trees.csv").read_bytes()
     assert a.bag.read_bytes() != c.bag.read_bytes()
+
+
+def test_simulate_events_takes_a_config_and_overrides(simulation):
+    from sim import simulate_events
+
+    quiet = make_config(lidar={"range_sigma_m": 0.0, "dropout_probability": 0.0}, site="young")
+    events = list(simulate_events(duration=0.2, seed=7, config=quiet))
+    assert [k for k, _, _ in events].count("scan") == 2
+    scan = next(m for k, _, m in events if k == "scan")
+    assert len(scan) > 40_000
+    # overrides win over the config, the rest of the config stays
+    mature = list(simulate_events(site="mature", duration=0.1, seed=7, config=quiet))
+    mature_scan = next(m for k, _, m in mature if k == "scan")
+    assert len(mature_scan) != len(scan)
+    first = next(m for k, _, m in simulation.events() if k == "scan")  # same site and seed, 2 % dropouts
+    assert 0.01 < 1 - len(first) / len(mature_scan) < 0.05

@@ -121,6 +121,12 @@ def test_exhaustive_adds_crossings_through_the_middle():
     assert np.min(np.linalg.norm(xy - centre, axis=1)) < 1.0
     loop_xy = loop.trajectory.poses(np.linspace(0, loop.duration, 3000))[:, :2, 3]
     assert np.min(np.linalg.norm(loop_xy - centre, axis=1)) > 8.0
+    kin = exhaustive.trajectory.kinematics(np.linspace(0, exhaustive.duration, 6000))
+    assert np.max(np.linalg.norm(kin.acceleration, axis=1)) < 1.5  # T-junctions are rounded too
+    assert np.linalg.norm(kin.poses[-1, :3, 3] - kin.poses[0, :3, 3]) < 0.05  # it closes as well
+    stems = np.array([[tr.x, tr.y, tr.dbh_m] for tr in loop.forest.trees])
+    gap = np.min(np.hypot(xy[:, None, 0] - stems[None, :, 0], xy[:, None, 1] - stems[None, :, 1]) - stems[None, :, 2] / 2)
+    assert gap > 1.0
 
 
 def _planar_truth_in_odom_frame(sim):

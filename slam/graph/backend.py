@@ -242,7 +242,7 @@ class GraphBackend:
         elif rel_odom is None:
             self._skip("wheel", why)
         else:
-            graph.add(between_pose_factor(X(prev), X(k), rel_odom, self.noise.wheel_between(rel_odom, slope_angle(T_prev))))
+            graph.add(between_pose_factor(X(prev), X(k), rel_odom, self.noise.wheel_between(rel_odom, slope_angle(T_prev), dt)))
             constrained += 1
             if not cfg.use_icp:
                 guess = T_prev @ rel_odom

@@ -43,11 +43,11 @@ class NoiseModels:
         )
 
     # --- between factors on poses ---
-    def wheel_between(self, T_prev_curr: np.ndarray, slope_rad: float = 0.0) -> gtsam.noiseModel.Base:
+    def wheel_between(self, T_prev_curr: np.ndarray, slope_rad: float = 0.0, dt: float = 0.0) -> gtsam.noiseModel.Base:
         """Skid-steer odometry noise for one keyframe step ``T_prev_curr`` (4x4, in the previous base frame).
 
-        Sigmas grow with the distance travelled and the angle turned; translation
-        sigmas grow with the slope, where tracks slip.
+        Sigmas grow with the distance travelled, the angle turned and (yaw) the
+        time ``dt`` (s); translation sigmas grow with the slope, where tracks slip.
         """
         w = self.config.wheel
         distance = float(np.linalg.norm(T_prev_curr[:3, 3]))
@@ -55,7 +55,7 @@ class NoiseModels:
         slip = 1.0 + w.slope_slip_gain * float(np.tan(min(abs(slope_rad), np.radians(60.0))))
         trans = np.array([w.forward_sigma_per_m, w.lateral_sigma_per_m, w.vertical_sigma_per_m]) * distance * slip
         roll_pitch = w.roll_pitch_sigma_per_m * distance
-        yaw_sigma = w.yaw_sigma_per_rad * yaw + w.yaw_sigma_per_m * distance
+        yaw_sigma = w.yaw_sigma_per_rad * yaw + w.yaw_sigma_per_m * distance + w.yaw_sigma_per_s * max(dt, 0.0)
         rot = np.array([roll_pitch, roll_pitch, yaw_sigma])
         sigmas = np.r_[np.maximum(rot, w.floor_sigma_rad), np.maximum(trans, w.floor_sigma_m)]
         return gtsam.noiseModel.Diagonal.Sigmas(sigmas)

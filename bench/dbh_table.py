@@ -1,0 +1,269 @@
+"""Reproduce the paper's DBH table on simulated maps built from ground-truth poses.
+
+    nice -n 10 .venv/bin/python bench/dbh_table.py [--sites young mixed mature maple] [--out docs/dbh-methods.md]
+
+Every site's loop is simulated and every 5th scan placed with its exact pose
+(``bench/dbh_data.py``, cached under ``runs/cache/``), so only DBH estimation
+is measured. Boxes come from the truth (the paper's manual boxes: the stem at
+breast height +/- its radius + 0.25 m, so branches and noise are inside), and
+as in the paper only trees observed closer than 10 m are scored (here also
+DBH >= 10 cm: the merchantable stems). The slices (1.3 m +/- 0.30 m above the
+DTM) are cut once per site and cached; every hyperparameter set refits them:
+normals depend only on q, sub-slices only on h and n_cyls, and V_median /
+V_mean are two votes over the same cylinders.
+
+Methods: A_LLS, A_N, A_LLS+C_NLS, A_N+C_NLS, A_LLS+C_NLSN, A_N+C_NLSN (all
+with Hyper and RANSAC), each voted with V_median and V_mean, over
+q in {15,20,25}, n_cyls in 1..5, h in {20..60} cm, eps in {1,2,3} cm. Prints
+the table in the paper's format, the per-site breakdown of each method's best
+setting, the default method's sigma coverage, and how long the grid took.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from dbh_data import CACHE, SITES, load_site  # noqa: E402
+
+from dbh.config import DbhConfig  # noqa: E402
+from dbh.estimate import TreeBox, TreeSlices, fit_slices, select_slices  # noqa: E402
+from dbh.evaluate import min_observation_distance  # noqa: E402
+from dbh.ground import build_dtm  # noqa: E402
+
+METHODS = {
+    "A_LLS": ("A_LLS", "none"),
+    "A_N": ("A_N", "none"),
+    "A_LLS + C_NLS": ("A_LLS", "C_NLS"),
+    "A_N + C_NLS": ("A_N", "C_NLS"),
+    "A_LLS + C_NLSN": ("A_LLS", "C_NLSN"),
+    "A_N + C_NLSN": ("A_N", "C_NLSN"),
+}
+PAPER = {  # RMSE cm, bias cm, fail %, q, n_cyls, h cm, eps cm (V_median)
+    "A_LLS": (5.08, -0.95, 11.41, 25, 1, 20, 3),
+    "A_N": (4.41, 0.72, 13.61, None, 3, 60, 3),
+    "A_LLS + C_NLS": (3.76, -0.62, 6.23, 25, 5, 60, 2),
+    "A_N + C_NLS": (3.45, -0.41, 6.46, None, 5, 60, 2),
+    "A_LLS + C_NLSN": (3.86, -0.18, 6.54, 25, 3, 40, 2),
+    "A_N + C_NLSN": (3.66, 0.00, 7.53, 20, 5, 50, 1),
+}
+Q_VALUES = (15, 20, 25)
+N_CYLS = (1, 2, 3, 4, 5)
+H_VALUES = (0.20, 0.30, 0.40, 0.50, 0.60)
+EPS_VALUES = (0.01, 0.02, 0.03)
+MAX_DISTANCE_M = 10.0
+MIN_DBH_M = 0.10
+BOX_MARGIN_M = 0.25
+MAX_TREES_PER_SITE = 120
+"""Scored trees per site (a seeded sample when a site has more): keeps the full grid within minutes."""
+MAX_SLICE_POINTS = 2000
+"""Points kept per tree's 60 cm slice (seeded thinning): the simulated maps are denser than mobile lidar."""
+
+
+def site_slices(site: str, config: DbhConfig) -> tuple[TreeSlices, dict]:
+    """The cached 0.60 m slices of a site's scored trees, and their truth."""
+    path = CACHE / f"dbh_slices_{site}.npz"
+    if path.is_file():
+        d = np.load(path, allow_pickle=False)
+        slices = TreeSlices(d["tree_ids"], d["center_xy"], d["z_ground"], d["breast_z"], d["points"], d["tree_index"],
+                            float(d["thickness"]), [""] * len(d["tree_ids"]), [""] * len(d["tree_ids"]))
+        truth = {k[6:]: d[k] for k in d.files if k.startswith("truth_")}
+        return slices, truth
+    m = load_site(site)
+    trees = m.trees
+    distance = min_observation_distance(np.column_stack([trees["x_bh"], trees["y_bh"]]), m.trajectory)
+    scored = (distance <= MAX_DISTANCE_M) & (trees["dbh_m"] >= MIN_DBH_M)
+    trees, distance = trees[scored], distance[scored]
+    rng = np.random.default_rng(0)
+    if len(trees) > MAX_TREES_PER_SITE:
+        pick = np.sort(rng.choice(len(trees), MAX_TREES_PER_SITE, replace=False))
+        trees, distance = trees[pick], distance[pick]
+    ground = build_dtm(m.points, config.ground)
+    boxes = [TreeBox(int(t["tree_id"]), t["x_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M, t["y_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M,
+                     t["z_ground"] - 1.0, t["x_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M, t["y_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M,
+                     t["z_ground"] + 4.0) for t in trees]
+    slices = select_slices(m.points, boxes, ground, config, thickness_m=max(H_VALUES))
+    # thin every slice to a mobile-lidar density (the grid refits it ~1000 times)
+    order = rng.permutation(len(slices.points))
+    rank = np.empty(len(order), np.int64)
+    sorted_idx = order[np.argsort(slices.tree_index[order], kind="stable")]
+    counts = np.bincount(slices.tree_index, minlength=len(slices))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rank[sorted_idx] = np.arange(len(order)) - np.repeat(starts, counts)
+    keep = rank < MAX_SLICE_POINTS
+    slices = TreeSlices(slices.tree_ids, slices.center_xy, slices.z_ground, slices.breast_z, slices.points[keep],
+                        slices.tree_index[keep], slices.thickness_m, slices.status, slices.reason)
+    truth = {"dbh_m": trees["dbh_m"], "x_bh": trees["x_bh"], "y_bh": trees["y_bh"], "z_ground": trees["z_ground"],
+             "distance_m": distance, "lean_deg": trees["lean_deg"]}
+    np.savez(path, tree_ids=slices.tree_ids, center_xy=slices.center_xy, z_ground=slices.z_ground,
+             breast_z=slices.breast_z, points=slices.points.astype(np.float32), tree_index=slices.tree_index,
+             thickness=slices.thickness_m, **{f"truth_{k}": v for k, v in truth.items()})
+    return slices, truth
+
+
+def merge(parts: list[TreeSlices]) -> tuple[TreeSlices, np.ndarray]:
+    """One TreeSlices of every site (so each grid point is a single batched call), and each tree's site index."""
+    offset = np.cumsum([0] + [len(p) for p in parts[:-1]])
+    merged = TreeSlices(
+        np.concatenate([p.tree_ids for p in parts]),
+        np.concatenate([p.center_xy for p in parts]),
+        np.concatenate([p.z_ground for p in parts]),
+        np.concatenate([p.breast_z for p in parts]),
+        np.concatenate([p.points.astype(float) for p in parts]),
+        np.concatenate([p.tree_index + o for p, o in zip(parts, offset)]),
+        min(p.thickness_m for p in parts),
+        [""] * sum(len(p) for p in parts),
+        [""] * sum(len(p) for p in parts),
+    )
+    site_of = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    return merged, site_of
+
+
+def score(dbh: np.ndarray, truth: np.ndarray, ok: np.ndarray, mask: np.ndarray | None = None) -> tuple[float, float, float]:
+    """RMSE (cm), bias (cm) and fail rate (%) the paper's way over the trees in ``mask``."""
+    mask = np.ones(len(dbh), bool) if mask is None else mask
+    error = dbh[mask] - truth[mask]
+    failed = ~ok[mask] | ~np.isfinite(error) | (np.abs(np.nan_to_num(error, nan=1.0)) > 0.20)
+    good = error[~failed]
+    rmse = 100 * float(np.sqrt(np.mean(good**2))) if len(good) else float("nan")
+    bias = 100 * float(np.mean(good)) if len(good) else float("nan")
+    return rmse, bias, 100 * float(failed.mean()) if len(error) else float("nan")
+
+
+def votes(results) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """V_median and V_mean of the same sub-slice cylinders, and which trees are ok."""
+    ok = np.array([r.status == "ok" for r in results])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = [np.array(r.cylinder_diameters_m, float) for r in results]
+        med = np.array([np.nanmedian(x) if ok_ else np.nan for x, ok_ in zip(d, ok)])
+        mean = np.array([np.nanmean(x) if ok_ else np.nan for x, ok_ in zip(d, ok)])
+    return med, mean, ok
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sites", nargs="+", default=list(SITES), choices=SITES)
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent.parent / "docs" / "dbh-methods.md")
+    parser.add_argument("--quick", action="store_true", help="A reduced grid (q 20, n_cyls 1/3/5, h 20/40/60, eps 1/2): a smoke run.")
+    args = parser.parse_args()
+    base = DbhConfig()
+    started = time.perf_counter()
+    parts, truths = [], []
+    for site in args.sites:
+        t0 = time.perf_counter()
+        s, t = site_slices(site, base)
+        parts.append(s)
+        truths.append(t)
+        print(f"{site}: {len(s)} trees scored, {len(s.points)} slice points ({time.perf_counter() - t0:.1f} s)", flush=True)
+    prep_seconds = time.perf_counter() - started
+    slices, site_of = merge(parts)
+    truth = np.concatenate([t["dbh_m"] for t in truths])
+    q_values, n_cyls, h_values, eps_values = (Q_VALUES, N_CYLS, H_VALUES, EPS_VALUES)
+    if args.quick:
+        q_values, n_cyls, h_values, eps_values = (20,), (1, 3, 5), (0.2, 0.4, 0.6), (0.01, 0.02)
+
+    grid_started = time.perf_counter()
+    normals = {}
+    for q in q_values:
+        normals[q] = slices.normals(q)
+    normals_seconds = time.perf_counter() - grid_started
+    rows = []  # (method, voting, q, n, h, eps, rmse, bias, fail, per-site list)
+    calls = 0
+    total = sum(len(q_values) if (a == "A_LLS" or c == "C_NLSN") else 1 for a, c in METHODS.values()) * len(n_cyls) * len(h_values) * len(eps_values)
+    default_results = None
+    for name, (axis, cylinder) in METHODS.items():
+        uses_q = axis == "A_LLS" or cylinder == "C_NLSN"
+        for q, n, h, eps in itertools.product(q_values if uses_q else (None,), n_cyls, h_values, eps_values):
+            cfg = base.model_copy(update={"axis": axis, "cylinder": cylinder, "q": q or 20, "n_cyls": n,
+                                          "slice_thickness_m": h, "ransac_eps_m": eps})
+            results = fit_slices(slices, cfg, normals=normals[q] if uses_q else None)
+            calls += 1
+            med, mean, ok = votes(results)
+            for voting, dbh in (("V_median", med), ("V_mean", mean)):
+                per_site = [score(dbh, truth, ok, site_of == i) for i in range(len(args.sites))]
+                rows.append((name, voting, q, n, h, eps, *score(dbh, truth, ok), per_site))
+            if (axis, cylinder, n, h, eps) == ("A_N", "C_NLS", 5, 0.6, 0.02):
+                default_results = results
+            if calls % 25 == 0:
+                print(f"  {calls}/{total} fits, {time.perf_counter() - grid_started:.0f} s", flush=True)
+    grid_seconds = time.perf_counter() - grid_started
+
+    def best(name, voting):
+        cands = [r for r in rows if r[0] == name and r[1] == voting and np.isfinite(r[6])]
+        return min(cands, key=lambda r: r[6]) if cands else None
+
+    lines = []
+    lines.append("# DBH methods on simulated maps: the paper's table reproduced\n")
+    lines.append("Generated by `nice -n 10 .venv/bin/python bench/dbh_table.py` "
+                 f"({'quick grid' if args.quick else 'full grid'}; sites: {', '.join(args.sites)}). "
+                 "Maps: every 5th scan of each site's loop at 0.5 m/s placed with its exact ground-truth pose "
+                 "(only DBH is measured). Boxes from the truth (stem +/- radius + 0.25 m, branches included); "
+                 f"slices thinned to <= {MAX_SLICE_POINTS} points per tree, at most {MAX_TREES_PER_SITE} trees per site (seeded); "
+                 f"trees with DBH >= {100 * MIN_DBH_M:.0f} cm observed closer than {MAX_DISTANCE_M:.0f} m: "
+                 f"{len(slices)} trees ({', '.join(f'{s} {len(p)}' for s, p in zip(args.sites, parts))}). "
+                 "Failure = not ok (too few points, fit failed) or |error| > 20 cm; failures are left out of RMSE and bias.\n")
+    for voting in ("V_median", "V_mean"):
+        lines.append(f"\n## Best hyperparameters per method, {voting}\n")
+        header = "| | " + " | ".join(METHODS) + " |"
+        lines.append(header)
+        lines.append("|---" * (len(METHODS) + 1) + "|")
+        bests = [best(name, voting) for name in METHODS]
+        fmt = lambda f, r: f(r) if r is not None else "-"  # noqa: E731
+        lines.append("| RMSE (cm) | " + " | ".join(fmt(lambda r: f"{r[6]:.2f}", r) for r in bests) + " |")
+        lines.append("| Bias (cm) | " + " | ".join(fmt(lambda r: f"{r[7]:+.2f}", r) for r in bests) + " |")
+        lines.append("| Fail rate (%) | " + " | ".join(fmt(lambda r: f"{r[8]:.2f}", r) for r in bests) + " |")
+        lines.append("| q | " + " | ".join(fmt(lambda r: "N/A" if r[2] is None else str(r[2]), r) for r in bests) + " |")
+        lines.append("| n_cyls | " + " | ".join(fmt(lambda r: str(r[3]), r) for r in bests) + " |")
+        lines.append("| h (cm) | " + " | ".join(fmt(lambda r: f"{100 * r[4]:.0f}", r) for r in bests) + " |")
+        lines.append("| eps (cm) | " + " | ".join(fmt(lambda r: f"{100 * r[5]:.0f}", r) for r in bests) + " |")
+    lines.append("\n## The paper's table (real mobile lidar, ICP maps, V_median), for comparison\n")
+    lines.append("| | " + " | ".join(METHODS) + " |")
+    lines.append("|---" * (len(METHODS) + 1) + "|")
+    for label, k, f in (("RMSE (cm)", 0, "{:.2f}"), ("Bias (cm)", 1, "{:+.2f}"), ("Fail rate (%)", 2, "{:.2f}"),
+                        ("q", 3, "{}"), ("n_cyls", 4, "{}"), ("h (cm)", 5, "{}"), ("eps (cm)", 6, "{}")):
+        lines.append(f"| {label} | " + " | ".join("N/A" if PAPER[m][k] is None else f.format(PAPER[m][k]) for m in METHODS) + " |")
+    lines.append("\n## Per site (V_median, each method at its best overall setting): RMSE cm / bias cm / fail %\n")
+    lines.append("| method | " + " | ".join(args.sites) + " |")
+    lines.append("|---" * (len(args.sites) + 1) + "|")
+    for name in METHODS:
+        r = best(name, "V_median")
+        if r is None:
+            continue
+        lines.append(f"| {name} | " + " | ".join(f"{a:.2f} / {b:+.2f} / {c:.1f}" for a, b, c in r[9]) + " |")
+    # the default method (the paper's best setting) and the honesty of its sigma
+    if default_results is not None:
+        dbh = np.array([r.dbh_m for r in default_results])
+        sig = np.array([r.dbh_sigma_m for r in default_results])
+        ok = np.array([r.status == "ok" for r in default_results])
+        err = dbh - truth
+        good = ok & np.isfinite(err) & (np.abs(np.nan_to_num(err, nan=1)) <= 0.2)
+        coverage = float(np.mean(np.abs(err[good]) <= sig[good]))
+        coverage2 = float(np.mean(np.abs(err[good]) <= 2 * sig[good]))
+        rmse, bias, fail = score(dbh, truth, ok)
+        lines.append("\n## Default method (A_N + Hyper + C_NLS + V_median, h 60 cm, n_cyls 5, eps 2 cm)\n")
+        lines.append(f"RMSE {rmse:.2f} cm, bias {bias:+.2f} cm, fail rate {fail:.2f} % over {len(dbh)} trees; "
+                     f"|error| <= 1 sigma for {100 * coverage:.1f} % of the non-failed trees (2 sigma: {100 * coverage2:.1f} %); "
+                     f"median sigma {100 * np.nanmedian(sig[good]):.2f} cm.\n")
+    lines.append("\n## Time\n")
+    lines.append(f"Slices cut (or read from the cache) in {prep_seconds:.1f} s; the grid ({calls} batched fits x 2 votes "
+                 f"= {len(rows)} method/hyperparameter combinations over {len(slices)} trees) took {grid_seconds:.1f} s, "
+                 f"of which normals {normals_seconds:.1f} s, on a shared 2-core machine (`nice -n 10`).\n")
+    text = "\n".join(lines) + "\n"
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
