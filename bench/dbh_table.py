@@ -63,7 +63,7 @@ EPS_VALUES = (0.01, 0.02, 0.03)
 MAX_DISTANCE_M = 10.0
 MIN_DBH_M = 0.10
 BOX_MARGIN_M = 0.25
-MAX_TREES_PER_SITE = 120
+MAX_TREES_PER_SITE = 60
 """Scored trees per site (a seeded sample when a site has more): keeps the full grid within minutes."""
 MAX_SLICE_POINTS = 2000
 """Points kept per tree's 60 cm slice (seeded thinning): the simulated maps are denser than mobile lidar."""

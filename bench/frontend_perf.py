@@ -80,6 +80,7 @@ def main() -> None:
     scan_ms = np.asarray(scan_ms)
     n = len(scan_ms)
     stats = pipeline.stats()
+    print("time per stage (s, all scans):", {k: v for k, v in stats.items() if k.startswith("time_")})
     print(f"{args.site} loop at {args.speed} m/s: {n} scans ({n / 10:.0f} s of driving), {n_points / n:.0f} points per scan, "
           f"{stats['fallbacks']} fallbacks, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"per scan (decode + pipeline): median {np.median(scan_ms):.1f} ms, p99 {np.percentile(scan_ms, 99):.1f} ms, max {scan_ms.max():.1f} ms")

@@ -33,14 +33,8 @@ def main() -> None:
     tm = truth_map(args.site, args.trajectory, seed=args.seed, duration=args.duration, scan_stride=args.stride)
     wall = time.perf_counter() - t
     arr = tm.trees_array()
-    stem = np.flatnonzero(tm.tree_index >= 0)
-    k = tm.tree_index[stem]
-    band = np.abs(tm.points[stem, 2] - arr["z_ground"][k] - 1.3) < 0.1
-    errors = []
-    for tree in np.unique(k[band]):
-        pts = tm.points[stem[band][k[band] == tree], :2].astype(float)
-        if len(pts) >= 200 and arr["dbh_m"][tree] >= 0.10:
-            errors.append(2 * hyperLSQ(pts)[2] - arr["dbh_m"][tree])
+    errors = [2 * hyperLSQ(pts[:, :2].astype(float))[2] - arr["dbh_m"][tree]
+              for tree, pts in tm.breast_height_slices(0.1, min_points=200).items() if arr["dbh_m"][tree] >= 0.10]
     e = 100 * np.asarray(errors)
     print(f"truth map {args.site} {args.trajectory} seed {args.seed}: {len(tm.stamps)} scans (stride {args.stride}), "
           f"{len(tm.points) / 1e6:.1f} M points in {wall:.1f} s")

@@ -518,8 +518,8 @@ def fit_cylinders_nls(
         rho = np.where(better[:, None], rho_new, rho)
         d = np.where(better[:, None], d_new, d)
         lam = np.where(better, lam / 3.0, lam * 4.0)
-        # converged everywhere: steps below a micrometre and a micro-radian
-        if np.all(~better | (np.abs(step).max(axis=1) < 1e-7)) and np.all(lam < 1e6):
+        # converged (steps below a micrometre and a micro-radian) or stalled (damping huge) everywhere
+        if np.all((np.abs(step).max(axis=1) < 1e-6) | (lam > 1e6)):
             break
 
     # keep the axis pointing up and the axis point at the set's mean height along the axis

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from typing import Callable
 
 log = logging.getLogger(__name__)
+
+GIL_SWITCH_INTERVAL_S = 0.001
+"""Python's thread switch interval in the serve process, seconds."""
 
 
 def run_service(config, stop: threading.Event, on_ready: Callable[[dict], None] | None = None, drain_timeout_s: float = 30.0) -> dict:
@@ -20,6 +24,9 @@ def run_service(config, stop: threading.Event, on_ready: Callable[[dict], None] 
     from service.node import ZenohNode
     from service.replay import make_pipeline
 
+    # Query callbacks run on Zenoh's threads: a 1 ms GIL switch interval (default 5 ms) bounds how
+    # long one waits behind the worker's Python code. The serve process owns its interpreter.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     pipeline = make_pipeline(config)
     core = ServiceCore(config, pipeline, state_dir=config.service.state.dir)
     try:

@@ -43,6 +43,21 @@ class TruthMap:
     site: dict
     """The site's parameters and counts (what ``site.yaml`` holds under ``site``)."""
 
+    def breast_height_slices(self, half_band_m: float = 0.1, min_points: int = 1) -> dict[int, np.ndarray]:
+        """Stem points of each tree within ``half_band_m`` of 1.3 m above its ground: tree index -> (n,3) float32.
+
+        Uses the simulator's own labels (``tree_index``), so it is the ideal segmentation.
+        """
+        stem = np.flatnonzero(self.tree_index >= 0)
+        owner = self.tree_index[stem]
+        z_ground = np.array([t.z_ground for t in self.trees])
+        keep = np.abs(self.points[stem, 2] - z_ground[owner] - 1.3) <= half_band_m
+        stem, owner = stem[keep], owner[keep]
+        order = np.argsort(owner, kind="stable")
+        stem, owner = stem[order], owner[order]
+        trees, starts, counts = np.unique(owner, return_index=True, return_counts=True)
+        return {int(t): self.points[stem[a : a + c]] for t, a, c in zip(trees, starts, counts) if c >= min_points}
+
     def trees_array(self) -> np.ndarray:
         """The trees' truth as a structured array (``TREE_DTYPE``)."""
         return np.array([(t.tree_id, t.species, t.x, t.y, t.z_ground, t.dbh_m, t.lean_deg, t.x_bh, t.y_bh, t.height_m)

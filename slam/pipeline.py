@@ -14,6 +14,7 @@ the same ``handle_imu`` / ``handle_odom`` / ``handle_scan`` calls. Per scan
 from __future__ import annotations
 
 import logging
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -76,6 +77,8 @@ class Pipeline:
         self._keep_clouds = slam.mode != "icp"
         self._clouds: list[tuple[float, np.ndarray]] = []  # graph mode: per-scan map clouds (base frame) to rebuild from
         self.counters: Counter = Counter()
+        self.timings: Counter = Counter()
+        """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
         self._recent_odom: list[OdomSample] = []  # until the first scan: to place it in the odometry frame
         self._T_prev: np.ndarray | None = None
         self._t_prev: float | None = None
@@ -135,11 +138,14 @@ class Pipeline:
         else:
             T_prev_curr = self.motion.relative_motion(self._t_prev, stamp)
             T_pred = self._T_prev @ T_prev_curr
+        clock = time.perf_counter()
         if slam.deskew:
             cloud_base = deskew_scan(points, times, stamp, self.motion, self.extrinsics.T_base_lidar)
         else:
             cloud_base = transform_points(self.extrinsics.T_base_lidar, points.astype(np.float64)).astype(np.float32)
+        clock = self._lap("deskew", clock)
         source = preprocess(cloud_base, slam.registration_voxel, slam.num_threads)
+        clock = self._lap("preprocess", clock)
 
         status, reason, information = "ok", "", None
         if len(self.local_map) == 0:
@@ -151,16 +157,19 @@ class Pipeline:
                 status, reason = "odometry_fallback", reg.reason
                 self.counters["fallbacks"] += 1
                 self.counters[f"fallback_{reg.reason}"] += 1
+        clock = self._lap("register", clock)
         if status == "ok":
             self.counters["registered"] += 1
             source_points = np.asarray(source.points())[:, :3]
             self.local_map.insert(transform_points(T, source_points), T[:3, 3])
+            clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = cloud_base[ranges <= slam.map_max_range]
                 if self._keep_clouds:
                     self._clouds.append((stamp, voxel_downsample(near, slam.map_voxel)))
                 else:
                     self.map.insert(transform_points(T, near.astype(np.float64)))
+                clock = self._lap("map", clock)
         if self._T_prev is not None:
             self.motion.set_constant_velocity(invert_se3(self._T_prev) @ T, stamp - self._t_prev)
         self._T_prev, self._t_prev = T, stamp
@@ -176,6 +185,11 @@ class Pipeline:
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
 
+    def _lap(self, stage: str, since: float) -> float:
+        now = time.perf_counter()
+        self.timings[stage] += now - since
+        return now
+
     # --- queries ------------------------------------------------------------------------------------
     def trees(self) -> list[TreeRecord]:
         """Current tree list: the back end's landmarks (graph mode) or the last ``finish`` result."""
@@ -187,7 +201,8 @@ class Pipeline:
         out: dict[str, int | float] = {k: int(v) for k, v in self.counters.items()}
         for key in ("scans", "registered", "fallbacks", "skipped", "imu", "odom"):
             out.setdefault(key, 0)
-        out["local_map_voxels"] = len(self.local_map)
+        out["local_map_points"] = len(self.local_map)
+        out.update({f"time_{k}_s": round(float(v), 4) for k, v in self.timings.items()})
         out.update({k: v for k, v in self.backend.stats().items()})
         return out
 

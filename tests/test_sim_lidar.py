@@ -110,6 +110,10 @@ def test_truth_map_is_perfectly_localised_stems_at_their_truth_radius():
     radial = np.hypot(tm.points[stem, 0][band] - arr["x_bh"][k[band]], tm.points[stem, 1][band] - arr["y_bh"][k[band]])
     residual = radial - arr["dbh_m"][k[band]] / 2
     assert band.sum() > 300
+    slices = tm.breast_height_slices(0.05)
+    assert sum(len(v) for v in slices.values()) == band.sum()
+    some = max(slices, key=lambda t: len(slices[t]))
+    assert np.all(np.abs(slices[some][:, 2] - arr["z_ground"][some] - 1.3) <= 0.05)
     # range noise 2 cm is mostly along the ray; bark relief and ovality add a few mm
     assert abs(np.median(residual)) < 0.006
     assert np.percentile(np.abs(residual), 90) < 0.06
@@ -125,16 +129,8 @@ def test_full_mature_loop_truth_map_gives_back_the_tape_dbh():
     tm = truth_map("mature", scan_stride=4, seed=1)
     assert np.linalg.norm(tm.poses[-1, :3, 3] - tm.poses[0, :3, 3]) < 0.2  # the loop closes
     arr = tm.trees_array()
-    stem = np.flatnonzero(tm.tree_index >= 0)
-    k = tm.tree_index[stem]
-    band = np.abs(tm.points[stem, 2] - arr["z_ground"][k] - 1.3) < 0.1
-    errors = []
-    for tree in np.unique(k[band]):
-        pts = tm.points[stem[band][k[band] == tree], :2].astype(float)
-        if len(pts) < 200 or arr["dbh_m"][tree] < 0.1:
-            continue
-        _, _, r, _ = hyperLSQ(pts)
-        errors.append(2 * r - arr["dbh_m"][tree])
+    slices = tm.breast_height_slices(0.1, min_points=200)
+    errors = [2 * hyperLSQ(pts[:, :2].astype(float))[2] - arr["dbh_m"][tree] for tree, pts in slices.items() if arr["dbh_m"][tree] >= 0.1]
     errors = np.asarray(errors)
     assert len(errors) > 40
     assert abs(np.median(errors)) < 0.01 and np.sqrt(np.mean(errors**2)) < 0.02

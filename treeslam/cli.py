@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -54,6 +55,41 @@ def config_command(
 
     effective = load_config(config)
     typer.echo(DEFAULT_CONFIG_HEADER + yaml.safe_dump(effective.model_dump(mode="json"), sort_keys=False), nl=False)
+
+
+DEMO_SPEED_M_S = 1.0
+"""The demo drives at the paper's hard case, 1 m/s, where deskewing matters."""
+
+
+@app.command("demo")
+def demo_command(
+    site: str = typer.Option("mature", "--site", help="Forest preset: young, mixed, mature, maple, maple-leafoff."),
+    trajectory: str = typer.Option("loop", "--trajectory", help="loop or exhaustive."),
+    speed: float = typer.Option(DEMO_SPEED_M_S, "--speed", help="Cruise speed, m/s."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to drive (default: one full lap)."),
+    seed: int = typer.Option(1, "--seed", help="Seed of the site and the sensor noise."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (see configs/default.yaml)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: runs/demo-DATE-TIME)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite a previous run in --out."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars on stderr."),
+) -> None:
+    """Simulate a forest, replay it through the service, and print every tree's DBH beside the truth."""
+    import time
+
+    from sim.run import make_config
+    from treeslam.demo import format_summary, format_tree_table, run_demo
+    from treeslam.errors import ConfigError
+    from treeslam.progress import progress_bar
+
+    if duration is not None and duration <= 0:
+        raise ConfigError(f"--duration must be > 0 seconds, got {duration}")
+    cfg = make_config(config, site=site, trajectory=trajectory, speed_m_s=speed, duration_s=duration, seed=seed)
+    out = out if out is not None else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    typer.echo(f"demo: site {site}, {trajectory} at {speed} m/s, seed {seed}; writing {out}", err=True)
+    with progress_bar("simulate", unit="scan", enabled=progress) as on_sim, progress_bar("map", unit="scan", enabled=progress) as on_map:
+        result = run_demo(out, cfg, force=force, on_sim_progress=on_sim, on_map_progress=on_map)
+    for line in format_tree_table(result) + [""] + format_summary(result):
+        typer.echo(line)
 
 
 DEFAULT_CONFIG_HEADER = (

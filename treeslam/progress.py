@@ -14,12 +14,19 @@ ProgressCallback = Callable[[int, int], None]
 
 @contextmanager
 def progress_bar(desc: str, unit: str = "it", enabled: bool = True) -> Iterator[ProgressCallback]:
-    """Yield an ``on_progress(done, total)`` callback that drives a tqdm bar on stderr."""
+    """Yield an ``on_progress(done, total)`` callback that drives a tqdm bar on stderr.
+
+    The bar appears on the first call, so several bars can be prepared at once
+    and show up one after the other as their stages start.
+    """
     from tqdm import tqdm
 
-    bar = tqdm(desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, leave=True)
+    bars = []
 
     def update(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, leave=True))
+        bar = bars[0]
         if total and bar.total != total:
             bar.total = total
         bar.n = done
@@ -28,4 +35,5 @@ def progress_bar(desc: str, unit: str = "it", enabled: bool = True) -> Iterator[
     try:
         yield update
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
