@@ -16,11 +16,22 @@ OVERLAP_VOXEL_M = 1.0
 _KEY_BITS = 21
 #: Tiles of the output map are 2**TILE_SHIFT voxels a side (256 x 2 cm = 5.12 m).
 TILE_SHIFT = 8
+_TILE_BITS = _KEY_BITS - TILE_SHIFT
+_LOCAL_BITS = 3 * TILE_SHIFT
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 
 
 def _pack(idx: np.ndarray) -> np.ndarray:
     return (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
+
+
+def _tile_major_keys(idx: np.ndarray) -> np.ndarray:
+    """Voxel keys whose high bits are the tile (13 bits per axis) and low bits the voxel inside it (8 per axis)."""
+    tile = idx >> TILE_SHIFT
+    local = idx & ((1 << TILE_SHIFT) - 1)
+    tile_key = (tile[:, 0] << (2 * _TILE_BITS)) | (tile[:, 1] << _TILE_BITS) | tile[:, 2]
+    local_key = (local[:, 0] << (2 * TILE_SHIFT)) | (local[:, 1] << TILE_SHIFT) | local[:, 2]
+    return (tile_key << _LOCAL_BITS) | local_key
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -58,13 +69,12 @@ class VoxelMap:
         if len(points_world) == 0:
             return
         idx = np.floor(np.asarray(points_world) / self.voxel).astype(np.int64) + _KEY_OFFSET
-        idx = np.clip(idx, 0, (1 << _KEY_BITS) - 1)
-        keys = _pack(idx)
-        keys, first = np.unique(keys, return_index=True)
-        points = np.asarray(points_world, np.float32)[first]
-        tiles = _pack(idx[first] >> TILE_SHIFT)
-        order = np.argsort(tiles, kind="stable")
-        tiles, keys, points = tiles[order], keys[order], points[order]
+        keys = _tile_major_keys(np.clip(idx, 0, (1 << _KEY_BITS) - 1))
+        order = np.argsort(keys)  # one (SIMD) sort: grouped by tile, then by voxel
+        keys = keys[order]
+        first = np.r_[True, keys[1:] != keys[:-1]]  # any one point per voxel within a scan
+        keys, points = keys[first], np.asarray(points_world, np.float32)[order[first]]
+        tiles = keys >> _LOCAL_BITS
         bounds = np.flatnonzero(np.diff(tiles)) + 1
         for start, stop in zip(np.r_[0, bounds], np.r_[bounds, len(tiles)]):  # a few dozen tiles per scan
             tile = int(tiles[start])
@@ -79,10 +89,11 @@ class VoxelMap:
         self._pending_count.pop(tile, None)
         if not batches:
             return
-        new_keys = np.concatenate([b[0] for b in batches])
-        new_points = np.concatenate([b[1] for b in batches])
-        new_keys, first = np.unique(new_keys, return_index=True)  # earliest batch wins
-        new_points = new_points[first]
+        if len(batches) == 1:
+            new_keys, new_points = batches[0]
+        else:
+            new_keys, first = np.unique(np.concatenate([b[0] for b in batches]), return_index=True)  # earliest batch wins
+            new_points = np.concatenate([b[1] for b in batches])[first]
         old_keys, old_points = self._tiles.get(tile, (np.zeros(0, np.int64), np.zeros((0, 3), np.float32)))
         if len(old_keys):
             pos = np.clip(np.searchsorted(old_keys, new_keys), 0, len(old_keys) - 1)

@@ -176,3 +176,17 @@ def test_blocking_push_waits_for_the_worker_instead_of_dropping():
     assert not done.wait(0.3)  # blocked while the ring is full
     assert queues.take(timeout=0.1)[1].payload == b"a"
     assert done.wait(2.0) and queues.counters["dropped_scans"] == 0
+
+
+def test_a_scan_waits_for_the_imu_that_covers_its_sweep(live):
+    style, core, pub, keys, poses = live
+    for j in range(6):  # 400.00 .. 400.05
+        pub.put(keys["imu"], imu_cdr(400.0 + 0.01 * j))
+    pub.put(keys["lidar"], cloud_cdr(400.0, 0.0))  # its sweep ends at 400.099
+    time.sleep(0.1)  # the rest of the sweep's IMU arrives late, as over a real network
+    for j in range(6, 11):  # 400.06 .. 400.10
+        pub.put(keys["imu"], imu_cdr(400.0 + 0.01 * j))
+    assert _wait(lambda: core.status()["handled"]["lidar"] == 1), core.status()
+    # the pipeline had every IMU sample up to the sweep's end (10), not only the 6 that came first
+    assert core.pipeline_stats["imu"] == 10
+    assert core.status()["scans_without_full_inertial"] == 0

@@ -156,3 +156,22 @@ def test_port_in_use_is_a_clear_service_error(service):
         from service.session import open_session
 
         open_session(loopback_session(int(taken[0].rsplit(":", 1)[1])))
+
+
+def test_trees_command_prints_the_table_of_a_running_service(service, known_trees):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    core, _, _ = service
+    port = core.service.session.listen[0].rsplit(":", 1)[1]
+    treeslam = str(Path(sys.executable).with_name("treeslam"))
+    args = [treeslam, "trees", "--near", "20", "10", "--radius", "15", "--min-dbh", "0.3", "--connect", f"tcp/127.0.0.1:{port}"]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    expected = _expected(known_trees, (20.0, 10.0), 15.0, 0.3)
+    assert lines[0].split()[:2] == ["id", "x_m"] and lines[-1] == f"{len(expected)} tree(s)"
+    assert [int(line.split()[0]) for line in lines[1:-1]] == expected
+    bad = subprocess.run(args[:-2] + ["--max-dbh", "0.1", "--connect", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "min_dbh is larger than max_dbh" in bad.stderr
