@@ -69,6 +69,38 @@ MAX_SLICE_POINTS = 2000
 """Points kept per tree's 60 cm slice (seeded thinning): the simulated maps are denser than mobile lidar."""
 
 
+NOTES = """
+## How the methods are implemented (dbh/fit.py, dbh/estimate.py)
+
+* **Slice**: points of the box between breast height - h/2 and + h/2, breast height = 1.3 m above the raster
+  DTM (`dbh/ground.py`: 1 m cells, low percentile + the median of the lowest 10 cm layer, slope-corrected second
+  pass, 5x5 median outlier rejection, linear hole filling) at the box centre. The slice is cut into n_cyls
+  equal vertical sub-slices; every sub-slice of every tree is fitted in one padded numpy batch.
+* **Normals**: PCA of the q nearest neighbours within the tree's slice (one KD-tree for all trees).
+* **Axis**: A_N = vertical; A_LLS = eigenvector of the smallest eigenvalue of N^T N (= third right singular
+  vector of the normals matrix), pointing up.
+* **Circle**: Hyper (Al-Sharadqah & Chernov 2009) in Chernov's SVD form (agrees with circle-fit's `hyperSVD`
+  to 1e-13); Pratt and Taubin are also available (`dbh.circle`).
+* **RANSAC** with tolerance eps: three-point circles, scored on up to 64 random points of the sub-slice as
+  inliers minus points well inside the circle (a trunk is opaque), drawn from the vertically continuous points
+  (columns occupied through most of the slice) when there are at least 10; then Hyper on the inliers, one
+  consensus refresh, Hyper again.
+* **C_NLS / C_NLSN**: Levenberg-Marquardt on the geometric distance |(p - c) x a| - r (plus sum (n . a)^2 for
+  C_NLSN), started from the axis and the Hyper circle, in an unconstrained 5-parameter local chart (axis tilt
+  u, v; axis point s, t in the plane orthogonal to the axis; r) re-centred at every step. This has the
+  degrees of freedom of Lukacs et al.'s unconstrained parametrisation but is not their (rho, phi, theta,
+  alpha, k) form. After convergence the inliers are re-selected around the 3D cylinder and it is refitted
+  (a tilted stem seen along a vertical first guess keeps only a band of inliers otherwise).
+* **Voting**: V_median / V_mean of the sub-slice diameters.
+* **Plausibility (ours, not the paper's)**: a cylinder is rejected when it leans more than 35 deg, when more than
+  a quarter of its inliers' count lies well inside it, or when its diameter exceeds 2 m; a tree is fit_failed
+  when fewer than half of its sub-slices give a cylinder or when they disagree (robust spread > 25 %).
+* **dbh_sigma_m**: 1.2533 (median) x sqrt((spread^2 + mean fit variance) / k), the spread being the standard
+  deviation of the k sub-slice diameters and the fit variance the diameter variance of each Levenberg-Marquardt
+  fit (s^2 (J^T J)^-1), combined with a systematic term model_error_ratio (0.3) x the median RMS residual.
+"""
+
+
 def site_slices(site: str, config: DbhConfig) -> tuple[TreeSlices, dict]:
     """The cached 0.60 m slices of a site's scored trees, and their truth."""
     path = CACHE / f"dbh_slices_{site}.npz"
@@ -258,7 +290,7 @@ def main() -> None:
     lines.append(f"Slices cut (or read from the cache) in {prep_seconds:.1f} s; the grid ({calls} batched fits x 2 votes "
                  f"= {len(rows)} method/hyperparameter combinations over {len(slices)} trees) took {grid_seconds:.1f} s, "
                  f"of which normals {normals_seconds:.1f} s, on a shared 2-core machine (`nice -n 10`).\n")
-    text = "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n" + NOTES
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)

@@ -13,6 +13,7 @@ deskewing, with the trunk-surface spread (RMS distance of slice points to the tr
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -145,6 +146,7 @@ def main() -> None:
     parser.add_argument("--speeds", nargs="+", type=float, default=[0.5, 1.0])
     parser.add_argument("--duration", type=float, default=30.0, help="seconds of each run (short runs: say so)")
     parser.add_argument("--no-dbh", action="store_true")
+    parser.add_argument("--jsonl", help="also append each run's figures to this JSON-lines file as it finishes")
     args = parser.parse_args()
     rows = []
     print(f"# front-end evaluation, {args.duration:.0f} s per run")
@@ -155,6 +157,9 @@ def main() -> None:
             for speed in args.speeds:
                 row = evaluate_run(site, trajectory, speed, args.duration, with_dbh=not args.no_dbh)
                 rows.append(row)
+                if args.jsonl:
+                    with open(args.jsonl, "a") as f:
+                        f.write(json.dumps(row, default=float) + "\n")
                 print(f"| {site} | {trajectory} | {speed:.1f} | {row['scans']} | {row['ours_ape']:.3f} | {row['kiss_ape']:.3f} | {row['ours_rpe']:.3f} | "
                       f"{row['kiss_rpe']:.3f} | {row['ours_ms']:.1f} | {row['kiss_ms']:.1f} | {row['ours_fallbacks']} |", flush=True)
     if not args.no_dbh:

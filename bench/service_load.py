@@ -10,6 +10,7 @@ measured in the same run as the peer (the floor of Zenoh + Python).
 
     nice -n 10 .venv/bin/python bench/service_load.py              # 50 clients x 20 q/s, 10 s drive
     nice -n 10 .venv/bin/python bench/service_load.py --clients 10 --duration 5
+    nice -n 10 .venv/bin/python bench/service_load.py --clients 0     # ingest alone
 """
 
 from __future__ import annotations
@@ -132,8 +133,8 @@ def main() -> int:
     parser.add_argument("--site", default="young")
     parser.add_argument("--peer-seconds", type=float, default=3.0, help="seconds of the bare-queryable peer run")
     args = parser.parse_args()
-    if not (1 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
-        parser.error("bounded benchmark: 1-200 clients, <= 100 q/s each, <= 120 s")
+    if not (0 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
+        parser.error("bounded benchmark: 0-200 clients, <= 100 q/s each, <= 120 s")
 
     from service.session import free_tcp_port, loopback_session, open_session
     from service.state import ServiceState
@@ -177,7 +178,10 @@ def main() -> int:
 
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
-            lat, errors, timeouts = _query_clients(port, prefix, args.clients, args.qps, args.duration, extent)
+            if args.clients:
+                lat, errors, timeouts = _query_clients(port, prefix, args.clients, args.qps, args.duration, extent)
+            else:  # ingest alone, for comparison
+                lat, errors, timeouts = np.zeros(0), 0, 0
             feeder.join(timeout=args.duration + 30)
             time.sleep(2.0)
             replies = list(feeder_session.get(f"{prefix}/status", timeout=5.0))
@@ -197,7 +201,9 @@ def main() -> int:
         reply_bytes = store.snapshot().list_json(store.snapshot().ids[:12]).encode()
         peer_prefix = "peer/bare"
         queryable = peer.declare_queryable(f"{peer_prefix}/trees/**", lambda q: q.reply(f"{peer_prefix}/trees", reply_bytes))
-        peer_lat, peer_err, peer_to = _query_clients(peer_port, peer_prefix, args.clients, args.qps, args.peer_seconds, extent)
+        peer_lat, peer_err, peer_to = (
+            _query_clients(peer_port, peer_prefix, args.clients, args.qps, args.peer_seconds, extent) if args.clients else (np.zeros(0), 0, 0)
+        )
         queryable.undeclare()
         peer.close()
 
@@ -205,7 +211,7 @@ def main() -> int:
     print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz")
     service_fig = _figures("treeslam service", lat, sent, errors, timeouts)
     peer_fig = _figures("bare zenoh queryable", peer_lat, int(args.clients * int(args.peer_seconds * args.qps)), peer_err, peer_to)
-    if service_fig["median_ms"] and peer_fig["median_ms"]:
+    if service_fig["median_ms"] and peer_fig["median_ms"] and peer_fig["p99_ms"]:
         print(f"{'ratio service/peer':>22}: median {service_fig['median_ms'] / peer_fig['median_ms']:.2f}x, p99 {service_fig['p99_ms'] / peer_fig['p99_ms']:.2f}x")
     handled = status.get("handled", {})
     print(
@@ -213,7 +219,7 @@ def main() -> int:
         f"handled={handled.get('lidar')}, dropped={status.get('dropped_scans')}, rejected={status.get('rejected')}, "
         f"worker busy {status.get('worker_busy_s')} s"
     )
-    ok = bool(service_fig["median_ms"] and service_fig["median_ms"] < 10 and service_fig["p99_ms"] < 50 and status.get("dropped_scans") == 0)
+    ok = bool((service_fig["median_ms"] or not args.clients) and (not args.clients or (service_fig["median_ms"] < 10 and service_fig["p99_ms"] < 50)) and status.get("dropped_scans") == 0)
     print(f"{'targets':>22}: median < 10 ms, p99 < 50 ms, no dropped scans -> {'met' if ok else 'NOT met'}")
     return 0
 

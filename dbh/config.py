@@ -51,7 +51,7 @@ class SegmentConfig(StrictModel):
     """Smallest angular coverage of the fitted circle by the candidate's points, degrees."""
     max_residual_ratio: float = Field(0.25, gt=0.0)
     """Largest RMS circle residual as a fraction of the radius (branches and shrubs score worse)."""
-    max_points: int = Field(400, ge=50)
+    max_points: int = Field(150, ge=30)
     """Candidates with more band points are thinned to this many before fitting (bounds time and memory)."""
 
     @model_validator(mode="after")
@@ -88,7 +88,7 @@ class DbhConfig(StrictModel):
     """Algebraic circle fit: hyper (Al-Sharadqah & Chernov 2009), pratt or taubin."""
     normals_weight: float = Field(1.0, ge=0.0)
     """Weight of the normals penalty of C_NLSN, metres per unit of (n . a)."""
-    nls_iterations: int = Field(20, ge=1, le=100)
+    nls_iterations: int = Field(15, ge=1, le=100)
     """Levenberg-Marquardt iterations of the cylinder fit."""
     min_points_per_cylinder: int = Field(8, ge=5)
     """A sub-slice with fewer points (or RANSAC inliers) gives no cylinder."""

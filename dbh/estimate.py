@@ -28,6 +28,9 @@ log = logging.getLogger(__name__)
 
 STATUSES = ("ok", "too_few_points", "fit_failed", "outside_map")
 
+SELECTION_MARGIN_M = 1.0
+"""Height band (beyond h/2 around breast height above the local DTM) pre-selected before the per-box cut, metres."""
+
 CONTINUITY_LAYERS = 6
 """Layers of the slice for the vertical-continuity test of RANSAC's scoring points."""
 CONTINUITY_MIN = 0.66
@@ -131,6 +134,12 @@ def select_slices(
     status = [""] * T
     reason = [""] * T
     covered = ground.covers(centers) if T else np.zeros(0, bool)
+    # keep only points near breast height above the local ground (boxes are cut by the DTM at their
+    # centre, which may differ from the local ground by the slope across the box: hence the margin)
+    if T and len(points):
+        hag = ground.height_above_ground(points)
+        near = np.abs(hag - config.breast_height_m) <= thickness / 2.0 + SELECTION_MARGIN_M
+        points = points[near]
     order = np.argsort(points[:, 0], kind="stable")
     xs = points[order, 0]
     chunks_points, chunks_index = [], []
@@ -297,61 +306,51 @@ def fit_slices(
     s2 = sigmas.reshape(T, C)
     ok2 = ok.reshape(T, C)
     dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting, rms.reshape(T, C), config.model_error_ratio)
+    need = max(1, int(np.ceil(config.min_cylinder_share * C - 1e-9)))
     results = []
     for t in range(T):
-        tid = int(slices.tree_ids[t])
-        cx, cy = slices.center_xy[t]
-        zg = float(slices.z_ground[t])
-        common = dict(tree_id=tid, z_ground=zg, n_points=int(n_points[t]))
-        if slices.status[t]:
-            results.append(TreeDbh(x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status=slices.status[t], reason=slices.reason[t], **common))
-            continue
+        rows_t = slice(t * C, (t + 1) * C)
+        base = dict(tree_id=int(slices.tree_ids[t]), z_ground=float(slices.z_ground[t]), n_points=int(n_points[t]),
+                    cylinder_diameters_m=tuple(d2[t].tolist()))
+        cx, cy = (float(v) for v in slices.center_xy[t])
+
+        def failed(status: str, reason: str) -> TreeDbh:
+            return TreeDbh(x=cx, y=cy, dbh_m=np.nan, dbh_sigma_m=np.nan, status=status, reason=reason, **base)
+
         k = int(ok2[t].sum())
-        counts_t = group_counts[t * C : (t + 1) * C]
+        if slices.status[t]:
+            results.append(failed(slices.status[t], slices.reason[t]))
+            continue
         if k == 0:
-            if failed_chunk[t * C : (t + 1) * C].any():
-                status, reason = "fit_failed", "the batched fit raised; see the log"
-            elif counts_t.max(initial=0) < config.min_points_per_cylinder:
-                status = "too_few_points"
-                reason = f"{int(n_points[t])} slice points; every sub-slice has fewer than {config.min_points_per_cylinder}"
+            if failed_chunk[rows_t].any():
+                results.append(failed("fit_failed", "the batched fit raised; see the log"))
+            elif group_counts[rows_t].max(initial=0) < config.min_points_per_cylinder:
+                results.append(failed("too_few_points", f"{int(n_points[t])} slice points; every sub-slice has fewer "
+                                                        f"than {config.min_points_per_cylinder}"))
             else:
-                status, reason = "fit_failed", "no sub-slice gave a plausible cylinder (RANSAC inliers or radius out of range)"
-            results.append(TreeDbh(x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status=status, reason=reason,
-                                   cylinder_diameters_m=tuple(d2[t].tolist()), **common))
+                results.append(failed("fit_failed", "no sub-slice gave a plausible cylinder (RANSAC inliers or radius out of range)"))
+            continue
+        if k < need:
+            results.append(failed("fit_failed", f"only {k} of {C} sub-slices gave a plausible cylinder (need {need})"))
             continue
         sel = ok2[t]
-        need = max(1, int(np.ceil(config.min_cylinder_share * C - 1e-9)))
-        if k < need:
-            results.append(TreeDbh(
-                x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status="fit_failed",
-                reason=f"only {k} of {C} sub-slices gave a plausible cylinder (need {need})",
-                cylinder_diameters_m=tuple(d2[t].tolist()), **common))
+        good = d2[t][sel]
+        if k == 2:
+            spread = abs(good[0] - good[1]) / np.sqrt(2.0) / np.mean(good)
+        else:
+            spread = 1.4826 * np.median(np.abs(good - np.median(good))) / np.median(good) if k >= 3 else 0.0
+        if spread > config.max_cylinder_spread:
+            results.append(failed("fit_failed", f"the sub-slice cylinders disagree (robust spread {100 * spread:.0f} % of the diameter)"))
             continue
-        if k >= 2:
-            good = d2[t][sel]
-            if k == 2:
-                spread = abs(good[0] - good[1]) / np.sqrt(2.0) / np.mean(good)
-            else:
-                spread = 1.4826 * np.median(np.abs(good - np.median(good))) / np.median(good)
-            if spread > config.max_cylinder_spread:
-                results.append(TreeDbh(
-                    x=float(cx), y=float(cy), dbh_m=np.nan, dbh_sigma_m=np.nan, status="fit_failed",
-                    reason=f"the sub-slice cylinders disagree (robust spread {100 * spread:.0f} % of the diameter)",
-                    cylinder_diameters_m=tuple(d2[t].tolist()), **common))
-                continue
-        ax = np.median(axes[t * C : (t + 1) * C][sel], axis=0)
+        cyl_axes = axes[rows_t][sel]
+        cyl_centers = centers[rows_t][sel]
+        ax = np.median(cyl_axes, axis=0)
         ax = ax / np.linalg.norm(ax)
-        cen = centers[t * C : (t + 1) * C][sel]
-        # each cylinder's axis at the breast-height plane
-        at_bh = cen[:, :2] + axes[t * C : (t + 1) * C][sel][:, :2] * ((slices.breast_z[t] - cen[:, 2]) / axes[t * C : (t + 1) * C][sel][:, 2])[:, None]
+        # each cylinder's axis where it crosses the breast-height plane
+        at_bh = cyl_centers[:, :2] + cyl_axes[:, :2] * ((slices.breast_z[t] - cyl_centers[:, 2]) / cyl_axes[:, 2])[:, None]
         x, y = np.median(at_bh, axis=0)
-        results.append(
-            TreeDbh(
-                x=float(x), y=float(y), dbh_m=float(dbh[t]), dbh_sigma_m=float(dbh_sigma[t]), status="ok",
-                cylinder_diameters_m=tuple(d2[t].tolist()), axis=(float(ax[0]), float(ax[1]), float(ax[2])),
-                rms_m=float(np.nanmedian(rms[t * C : (t + 1) * C][sel])), **common,
-            )
-        )
+        results.append(TreeDbh(x=float(x), y=float(y), dbh_m=float(dbh[t]), dbh_sigma_m=float(dbh_sigma[t]), status="ok",
+                               axis=(float(ax[0]), float(ax[1]), float(ax[2])), rms_m=float(np.nanmedian(rms[rows_t][sel])), **base))
     return results
 
 

@@ -277,7 +277,7 @@ def ransac_circles(
     rng: np.random.Generator,
     max_radius: float = np.inf,
     min_radius: float = 0.0,
-    score_points: int = 96,
+    score_points: int = 64,
     work_budget: int = 4_000_000,
     score_mask: np.ndarray | None = None,
 ) -> np.ndarray:
@@ -623,7 +623,7 @@ def fit_cylinder_batch(
         wa = np.einsum("bmi,bi->bm", w, axis)
         dist = np.sqrt(np.maximum((w * w).sum(-1) - wa * wa, 0.0)) - radius[:, None]
         refreshed = (np.abs(dist) < eps) & mask
-        grow = refreshed.sum(1) > n_used
+        grow = refreshed.sum(1) > 1.05 * n_used + 2
         if np.any(grow):
             inliers = np.where(grow[:, None], refreshed, inliers)
             n_used = inliers.sum(axis=1)

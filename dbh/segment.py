@@ -25,6 +25,12 @@ from dbh.ground import GroundModel, build_dtm
 from treeslam.errors import InputError
 
 
+DETECTION_RANSAC_ITERATIONS = 100
+"""RANSAC hypotheses per trunk candidate in detection (at most the config's)."""
+DETECTION_NLS_ITERATIONS = 8
+"""Cylinder iterations per trunk candidate in detection (at most the config's)."""
+
+
 @dataclass(frozen=True)
 class TrunkDetection:
     """One detected trunk.
@@ -114,8 +120,11 @@ def detect_trunks(
     rng = np.random.default_rng(config.seed)
     P, mask, index = pad_groups(band[sel], group[sel], len(kept), seg.max_points, rng)
     H = np.where(mask, band_hag[sel][np.maximum(index, 0)], np.nan)
-    common = dict(circle_method=config.circle, eps=config.ransac_eps_m, ransac_iterations=config.ransac_iterations,
-                  min_points=seg.min_points, max_radius=seg.max_radius_m, rng=rng)
+    # detection needs a trunk's position, axis and radius, not the final DBH (estimate_trees refits with
+    # every point), so it works on thinned candidates with fewer hypotheses and iterations
+    common = dict(circle_method=config.circle, eps=config.ransac_eps_m,
+                  ransac_iterations=min(config.ransac_iterations, DETECTION_RANSAC_ITERATIONS),
+                  min_points=min(seg.min_points, seg.max_points), max_radius=seg.max_radius_m, rng=rng)
     # stage 1: a vertical circle per component rejects most shrubs and branches cheaply
     circle = fit_cylinder_batch(P, mask, None, axis_method="A_N", cylinder_method="none", **common)
     pre = circle.ok & (circle.radius >= 0.8 * seg.min_radius_m) & (circle.n_used >= seg.min_points)
@@ -124,7 +133,7 @@ def detect_trunks(
     P, mask, H = P[pre], mask[pre], H[pre]
     # stage 2: a full cylinder (tilt included) on the survivors
     fit = fit_cylinder_batch(P, mask, None, axis_method="A_N", cylinder_method="C_NLS",
-                             nls_iterations=config.nls_iterations, **common)
+                             nls_iterations=min(config.nls_iterations, DETECTION_NLS_ITERATIONS), **common)
     inliers = fit.inliers
     n_in = inliers.sum(axis=1)
     n_all = mask.sum(axis=1)

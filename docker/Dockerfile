@@ -1,6 +1,6 @@
 # treeslam Zenoh service image.
 #   docker build -f docker/Dockerfile -t treeslam-service .
-#   docker run --rm -p 7447:7447 -v treeslam-state:/var/lib/treeslam treeslam-service
+#   docker run --rm -p 7447:7447 -v treeslam-state:/var/lib/treeslam treeslam-service   # configs/service.yaml: peer on 7447
 # Stage 1 builds a venv with treeslam and its wheels; stage 2 copies only the venv.
 FROM python:3.11-slim AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
@@ -32,4 +32,4 @@ EXPOSE 7447/tcp
 # SIGTERM (docker stop) drains the queues, checkpoints and closes cleanly.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["treeslam", "serve"]
-CMD ["--config", "/etc/treeslam/service.yaml"]
+CMD ["--config", "/etc/treeslam/configs/service.yaml"]

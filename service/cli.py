@@ -81,7 +81,7 @@ def replay(
 
 
 def trees(
-    near: tuple[float, float] = typer.Option((None, None), "--near", help="X Y in the map frame, metres."),
+    near: Optional[tuple[float, float]] = typer.Option(None, "--near", help="X Y in the map frame, metres."),
     radius: Optional[float] = typer.Option(None, "--radius", help="Only trees within this distance of --near, metres."),
     min_dbh: Optional[float] = typer.Option(None, "--min-dbh", help="Smallest DBH, metres."),
     max_dbh: Optional[float] = typer.Option(None, "--max-dbh", help="Largest DBH, metres."),
@@ -95,7 +95,7 @@ def trees(
     """Query a running service for trees and print a table (nearest first with --near)."""
     from service.client import TreeClient
 
-    has_near = near is not None and near[0] is not None
+    has_near = bool(near) and near[0] is not None
     with TreeClient(prefix=prefix, connect=list(connect or []), timeout=timeout) as client:
         found = client.query(
             near=tuple(near) if has_near else None, radius=radius, min_dbh=min_dbh, max_dbh=max_dbh, status=status, limit=limit

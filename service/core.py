@@ -27,7 +27,19 @@ log = logging.getLogger(__name__)
 
 POSE_SCHEMA = "treeslam.pose/1"
 STATUS_SCHEMA = "treeslam.status/1"
-PIPELINE_STAT_KEYS = ("landmarks", "loop_closures", "skipped_factors", "keyframes", "fallbacks")
+
+
+def _pipeline_summary(stats: dict) -> dict:
+    """The headline counters of ``Pipeline.stats()`` (None where the mode has no such thing)."""
+    skipped = [int(v) for k, v in stats.items() if k.startswith("skipped_factor")]
+    landmarks = stats.get("landmarks_confirmed", stats.get("landmarks"))
+    return {
+        "landmarks": None if landmarks is None else int(landmarks),
+        "loop_closures": None if "loop_closures" not in stats else int(stats["loop_closures"]),
+        "skipped_factors": sum(skipped) if skipped else (0 if "keyframes" in stats and "frames" in stats else None),
+        "keyframes": None if "keyframes" not in stats else int(stats["keyframes"]),
+        "fallbacks": None if "fallbacks" not in stats else int(stats["fallbacks"]),
+    }
 
 
 class Listener(Protocol):
@@ -110,6 +122,7 @@ class ServiceCore:
         self._last_live_trees = time.monotonic()
         self._scans_since_live_trees = 0
         self._live_trees_cost = 0.0
+        self._can_checkpoint = True
         self._last_stamp = 0.0
         self._scans_since_checkpoint = 0
         self._lock = threading.Lock()
@@ -117,6 +130,8 @@ class ServiceCore:
         if self.state is not None:
             self._restore()
         self.worker = Worker(pipeline, self.queues, on_scan=self._on_scan, on_idle=self._maybe_checkpoint)
+        if self.resumed:
+            self.worker.resume_after(self._last_stamp)  # scans the checkpoint already holds are duplicates
 
     # --- restart ----------------------------------------------------------
     def _restore(self) -> None:
@@ -230,11 +245,16 @@ class ServiceCore:
         if not (force or (due and self._scans_since_checkpoint)):
             return
         self._last_checkpoint = time.monotonic()
-        self._last_live_trees = time.monotonic()
-        self._scans_since_live_trees = 0
         self._scans_since_checkpoint = 0
-        if hasattr(self.pipeline, "state"):
-            seconds = self.state.checkpoint(self.pipeline.state(), self._last_stamp, self._meta())
+        pipeline_state = None
+        if self._can_checkpoint and hasattr(self.pipeline, "state"):
+            try:
+                pipeline_state = self.pipeline.state()
+            except Exception as exc:  # e.g. a back end without state(): keep the trees, say so once
+                self._can_checkpoint = False
+                log.warning("the pipeline cannot checkpoint (%s): a restart will map afresh (published trees are kept)", exc)
+        if pipeline_state is not None:
+            seconds = self.state.checkpoint(pipeline_state, self._last_stamp, self._meta())
             log.info("checkpoint at %.3f took %.1f ms", self._last_stamp, seconds * 1e3)
         else:
             self.state.commit_scan([], self._meta())
@@ -284,13 +304,13 @@ class ServiceCore:
             "handled": {k: int(counters.get(f"handled_{k}", 0)) for k in ("lidar", "imu", "odom")},
             "dropped_scans": int(counters.get("dropped_scans", 0)),
             "rejected": rejected,
-            "errors": {k: int(v) for k, v in counters.items() if k.startswith(("pipeline_errors_", "callback_errors"))},
+            "errors": {k: int(v) for k, v in counters.items() if k.startswith(("pipeline_errors_", "callback_errors", "worker_errors"))},
             "scans_without_full_inertial": int(counters.get("scans_without_full_inertial", 0)),
             "nan_points_dropped": int(counters.get("nan_points_dropped", 0)),
             "trees": len(self.store.snapshot()),
             "tree_seq": self.store.seq,
             "worker_busy_s": round(self.worker.busy_s, 3),
-            **{k: stats.get(k) for k in PIPELINE_STAT_KEYS},
+            **_pipeline_summary(stats),
             "pipeline": {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))},
             "state": state,
             "last_pose": self.last_pose,

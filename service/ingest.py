@@ -203,6 +203,10 @@ class Worker:
         self.error: BaseException | None = None
         self.busy_s = 0.0
 
+    def resume_after(self, stamp: float) -> None:
+        """After a restore: scans stamped at or before ``stamp`` are already mapped (counted as duplicates)."""
+        self._last_fed["lidar"] = float(stamp)
+
     # --- thread control -------------------------------------------------
     def start(self) -> None:
         self._thread = threading.Thread(target=self.run, name="treeslam-worker", daemon=True)
@@ -220,14 +224,19 @@ class Worker:
         while True:
             inertial, scan_env, finished = self.queues.take(timeout=0.1)
             start = time.perf_counter()
-            self._accept_inertial(inertial)
-            if scan_env is not None:
-                self._process_scan(scan_env)
-            if finished:
-                self._feed_inertial_until(float("inf"))
-                self.busy_s += time.perf_counter() - start
-                break
+            try:
+                self._accept_inertial(inertial)
+                if scan_env is not None:
+                    self._process_scan(scan_env)
+                if finished:
+                    self._feed_inertial_until(float("inf"))
+            except Exception as exc:  # a bug of ours: keep the service alive, count and log it
+                self.error = exc
+                self.counters["worker_errors"] += 1
+                log.exception("worker step failed")
             self.busy_s += time.perf_counter() - start
+            if finished:
+                break
             self._call(self.on_idle)
 
     # --- steps ----------------------------------------------------------

@@ -121,22 +121,50 @@ def parse_tree_query(params: Mapping[str, str]) -> TreeQuery:
     return TreeQuery(near, radius, bounds.get("min_dbh"), bounds.get("max_dbh"), status, limit)
 
 
+def _compact(payload: dict) -> str:
+    return json.dumps(payload, separators=(",", ":"))
+
+
+def _columns(payloads: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xy (n,2), dbh (n,) with NaN for null, status (n,) object) of tree payloads."""
+    xy = np.array([[p["x"], p["y"]] for p in payloads], float).reshape(-1, 2)
+    dbh = np.array([np.nan if p["dbh_m"] is None else p["dbh_m"] for p in payloads], float)
+    status = np.array([p["status"] for p in payloads], dtype=object).reshape(-1)
+    return xy, dbh, status
+
+
 class TreeSnapshot:
     """An immutable view of the tree list: payloads plus column arrays for vectorised filtering."""
 
-    def __init__(self, payloads: Mapping[int, dict], previous: "TreeSnapshot | None" = None):
+    def __init__(self, payloads: Mapping[int, dict]):
         self.payloads: dict[int, dict] = dict(payloads)
-        cached = previous.json if previous is not None else {}
-        self.json: dict[int, str] = {
-            i: cached[i] if i in cached and previous.payloads[i] is p else json.dumps(p, separators=(",", ":"))
-            for i, p in self.payloads.items()
-        }
+        self.json: dict[int, str] = {i: _compact(p) for i, p in self.payloads.items()}
         ids = sorted(self.payloads)
         self.ids = np.array(ids, dtype=np.int64)
-        self.xy = np.array([[self.payloads[i]["x"], self.payloads[i]["y"]] for i in ids], float).reshape(-1, 2)
-        self.dbh = np.array([np.nan if self.payloads[i]["dbh_m"] is None else self.payloads[i]["dbh_m"] for i in ids], float)
-        self.status = np.array([self.payloads[i]["status"] for i in ids], dtype=object)
+        self.xy, self.dbh, self.status = _columns([self.payloads[i] for i in ids])
         self.seq = max((p["seq"] for p in self.payloads.values()), default=0)
+
+    def with_updates(self, updates: Mapping[int, dict]) -> "TreeSnapshot":
+        """A new snapshot with ``updates`` (id -> payload) applied; O(changes) Python, O(n) only in numpy copies."""
+        new = TreeSnapshot.__new__(TreeSnapshot)
+        new.payloads = {**self.payloads, **updates}
+        new.json = {**self.json, **{i: _compact(p) for i, p in updates.items()}}
+        ids = np.fromiter(updates.keys(), np.int64, len(updates))
+        rows = np.searchsorted(self.ids, ids)
+        exists = (rows < len(self.ids)) & (self.ids[np.minimum(rows, max(len(self.ids) - 1, 0))] == ids) if len(self.ids) else np.zeros(len(ids), bool)
+        xy, dbh, status = _columns(list(updates.values()))
+        new.ids, new.xy, new.dbh, new.status = self.ids.copy(), self.xy.copy(), self.dbh.copy(), self.status.copy()
+        new.xy[rows[exists]], new.dbh[rows[exists]], new.status[rows[exists]] = xy[exists], dbh[exists], status[exists]
+        if not exists.all():
+            fresh = ~exists
+            all_ids = np.concatenate([new.ids, ids[fresh]])
+            order = np.argsort(all_ids, kind="stable")
+            new.ids = all_ids[order]
+            new.xy = np.concatenate([new.xy, xy[fresh]])[order]
+            new.dbh = np.concatenate([new.dbh, dbh[fresh]])[order]
+            new.status = np.concatenate([new.status, status[fresh]])[order]
+        new.seq = max(self.seq, max((p["seq"] for p in updates.values()), default=0))
+        return new
 
     def __len__(self) -> int:
         return len(self.payloads)
@@ -151,15 +179,15 @@ class TreeSnapshot:
                 keep &= self.dbh <= query.max_dbh
         if query.status is not None:
             keep &= np.isin(self.status, list(query.status))
-        order = np.arange(len(self.ids))
-        if query.near is not None:
-            dist = np.hypot(self.xy[:, 0] - query.near[0], self.xy[:, 1] - query.near[1])
-            if query.radius is not None:
-                keep &= dist <= query.radius
-            order = np.argsort(dist, kind="stable")
-        chosen = order[keep[order]]
         limit = min(max_results, query.limit or max_results)
-        return [int(i) for i in self.ids[chosen[:limit]]]
+        if query.near is None:
+            return self.ids[np.flatnonzero(keep)[:limit]].tolist()
+        dist = np.hypot(self.xy[:, 0] - query.near[0], self.xy[:, 1] - query.near[1])
+        if query.radius is not None:
+            keep &= dist <= query.radius
+        chosen = np.flatnonzero(keep)  # filter first, then sort only the matches
+        chosen = chosen[np.argsort(dist[chosen], kind="stable")]
+        return self.ids[chosen[:limit]].tolist()
 
     def list_json(self, ids: Iterable[int], **extra) -> str:
         """The one reply to a list query: ``{"schema", "seq", "count", "trees": [...]}`` (``docs/schema/trees.json``)."""
@@ -191,14 +219,14 @@ class TreeStore:
         if not records:
             return []
         with self._lock:
-            payloads = dict(self._snapshot.payloads)
+            updates: dict[int, dict] = {}
             out = []
             for record in records:
                 self._seq += 1
                 payload = tree_payload(record, self._seq)
-                payloads[payload["id"]] = payload
+                updates[payload["id"]] = payload
                 out.append(payload)
-            self._snapshot = TreeSnapshot(payloads, previous=self._snapshot)
+            self._snapshot = self._snapshot.with_updates(updates)
         return out
 
     def load(self, payloads: Iterable[dict]) -> None:

@@ -3,10 +3,22 @@
 Entry points: ``truth_map`` (a perfectly localised map with the trees' truth),
 ``simulate_events`` / ``Simulation.events`` (time-ordered sensor messages),
 ``write_run`` (bag + truth files, what ``treeslam simulate`` does).
+
+They are imported lazily, so ``treeslam.config`` can import ``sim.config``
+(this package's config section) without a circular import.
 """
 
-from sim.api import TruthMap, simulate_events, truth_map
-from sim.forest import Forest, TreeTruth, build_forest
-from sim.run import Simulation, write_run
+from importlib import import_module
 
-__all__ = ["Forest", "Simulation", "TreeTruth", "TruthMap", "build_forest", "simulate_events", "truth_map", "write_run"]
+_EXPORTS = {
+    "TruthMap": "sim.api", "simulate_events": "sim.api", "truth_map": "sim.api",
+    "Forest": "sim.forest", "TreeTruth": "sim.forest", "build_forest": "sim.forest",
+    "Simulation": "sim.run", "write_run": "sim.run",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'sim' has no attribute {name!r}")

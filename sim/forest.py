@@ -112,7 +112,7 @@ class SitePreset:
 
 PRESETS: dict[str, SitePreset] = {
     "young": SitePreset("young", 30.0, 35.0, 30.0, 0.12, 0.05, 2800.0, {"balsam_fir": 0.85, "paper_birch": 0.15},
-                        0.14, 0.30, 0.15, 1.6, 0.3, 5.0, 1.0, 0.25, True, 0.45, 0.01, 0.01),
+                        0.14, 0.30, 0.15, 1.6, 0.3, 10.0, 1.0, 0.15, True, 0.45, 0.01, 0.01),
     "mixed": SitePreset("mixed", 50.0, 30.0, 0.0, 0.05, 0.03, 1100.0,
                         {"quaking_aspen": 0.4, "balsam_fir": 0.35, "white_spruce": 0.25},
                         0.18, 0.35, 0.2, 2.0, 2.0, 3.0, 1.5, 0.4, True, 0.5, 0.12, 0.06),
@@ -337,6 +337,112 @@ def _place_stems(preset: SitePreset, trails: np.ndarray, rng: np.random.Generato
     return cand[chosen], dbh[chosen]
 
 
+@dataclass
+class _StemLayout:
+    """Per-tree arrays the branch and crown builders need."""
+
+    xy: np.ndarray
+    z_ground: np.ndarray
+    lean_vec: np.ndarray
+    """Horizontal offset of the stem axis per metre of height (N,2)."""
+    height: np.ndarray
+    species: list[Species]
+    radius_bh: np.ndarray
+    """Nominal stem radius at breast height (N,), metres."""
+
+
+def _porous_tubes(centers: np.ndarray, radii: np.ndarray, keep: float, rng: np.random.Generator):
+    """Vertical tubes (crowns, shrubs) with a random ``1 - keep`` share of their triangles removed (porosity)."""
+    ones = np.ones((len(centers), 1))
+    v, f = tube_mesh(centers, radii, ones * [1.0, 0.0, 0.0], ones * [0.0, 1.0, 0.0])
+    return v, f[rng.random(len(f)) < keep]
+
+
+def _branch_mesh(preset: SitePreset, stems: _StemLayout, rng: np.random.Generator):
+    """Thin cones leaving the stems from ``branch_start_m`` to the top: drooping on conifers, rising on broadleaves."""
+    stem_above = np.clip(stems.height - preset.branch_start_m, 0.0, None)
+    owner = np.repeat(np.arange(len(stems.xy)), rng.poisson(preset.branches_per_m * stem_above))
+    if not len(owner):
+        return None
+    hb = preset.branch_start_m + rng.random(len(owner)) * stem_above[owner]
+    rel = hb / stems.height[owner]
+    az = rng.uniform(0, 2 * np.pi, len(owner))
+    conifer = np.array([stems.species[k].crown == "cone" for k in owner])
+    elev = np.radians(np.where(conifer, rng.uniform(-15, 10, len(owner)), rng.uniform(15, 50, len(owner))))
+    length = preset.branch_length_m * rng.uniform(0.4, 1.0, len(owner)) * np.where(conifer, 1.2 - rel, 0.5 + 0.5 * rel)
+    direction = np.column_stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
+    base = np.column_stack([stems.xy[owner] + hb[:, None] * stems.lean_vec[owner], stems.z_ground[owner] + hb])
+    r0 = np.clip(0.12 * stems.radius_bh[owner] * (1.2 - rel), 0.006, 0.05)
+    centers = np.stack([base, base + length[:, None] * direction], axis=1)
+    radii = np.stack([r0, 0.3 * r0], axis=1)[:, :, None] * np.ones((1, 1, 6))
+    u, v = _perpendicular_basis(direction)
+    return tube_mesh(centers, radii, u, v)
+
+
+def _crown_mesh(preset: SitePreset, stems: _StemLayout, rng: np.random.Generator):
+    """Porous crown shells: cones on conifers, ellipsoids on broadleaves, following the stem's lean."""
+    n, lat = len(stems.xy), 10
+    h = np.linspace(0.0, 1.0, lat)
+    crown_base = np.maximum(preset.crown_base_ratio * stems.height, preset.branch_start_m + 0.5)
+    crown_len = stems.height - crown_base + 0.3
+    conifer = np.array([s.crown == "cone" for s in stems.species])
+    crown_r = np.where(conifer, 0.12, 0.22) * stems.height * rng.uniform(0.7, 1.2, n)
+    profile = np.where(conifer[:, None], (1 - h)[None, :] * 0.95 + 0.05 * np.sin(np.pi * h)[None, :],
+                       np.sqrt(np.clip(1 - (2 * h - 1) ** 2, 0, 1))[None, :] + 0.02)
+    z = crown_base[:, None] + crown_len[:, None] * h[None, :]
+    centers = np.zeros((n, lat, 3))
+    centers[:, :, :2] = stems.xy[:, None, :] + z[:, :, None] * stems.lean_vec[:, None, :]
+    centers[:, :, 2] = stems.z_ground[:, None] + z
+    radii = (crown_r[:, None] * profile)[:, :, None] * rng.uniform(0.8, 1.2, (n, lat, 16))
+    return _porous_tubes(centers, radii, preset.foliage_keep, rng)
+
+
+def _scatter(preset: SitePreset, per_m2: float, rng: np.random.Generator) -> np.ndarray:
+    """A Poisson number (density ``per_m2``) of points placed uniformly over the site, (n,2) metres."""
+    n = rng.poisson(per_m2 * preset.width_m * preset.length_m)
+    return rng.uniform([0, 0], [preset.width_m, preset.length_m], (n, 2))
+
+
+def _shrub_mesh(preset: SitePreset, terrain: Terrain, trails: np.ndarray, rng: np.random.Generator):
+    """Porous half-ellipsoid shrubs, 0.3-0.9 m in radius, off the trails."""
+    xy = _scatter(preset, preset.shrubs_per_m2, rng)
+    if not len(xy):
+        return None
+    radius = rng.uniform(0.3, 0.9, len(xy))
+    keep = cKDTree(trails).query(xy)[0] > TRAIL_CLEARANCE_M + radius
+    xy, radius = xy[keep], radius[keep]
+    lat = 7
+    h = np.linspace(0.0, 1.0, lat)
+    height = radius * rng.uniform(1.0, 2.0, len(radius))
+    centers = np.zeros((len(xy), lat, 3))
+    centers[:, :, :2] = xy[:, None, :]
+    centers[:, :, 2] = terrain.height(xy[:, 0], xy[:, 1])[:, None] - 0.1 + height[:, None] * h[None, :]
+    radii = (radius[:, None] * np.sqrt(np.clip(1 - h**2, 0, 1)) + 0.01)[:, :, None] * rng.uniform(0.7, 1.2, (len(xy), lat, 10))
+    return _porous_tubes(centers, radii, 0.55, rng)
+
+
+def _log_mesh(preset: SitePreset, terrain: Terrain, trails: np.ndarray, rng: np.random.Generator):
+    """Fallen branches and logs (1-5 m long, 3-18 cm in radius) lying on the ground, well off the trails."""
+    mid = _scatter(preset, preset.logs_per_m2, rng)
+    n_log = len(mid)
+    if not n_log:
+        return None
+    length = rng.uniform(1.0, 5.0, n_log)
+    radius = rng.uniform(0.03, 0.18, n_log)
+    az = rng.uniform(0, np.pi, n_log)
+    direction = np.column_stack([np.cos(az), np.sin(az)])
+    ends = np.stack([mid - 0.5 * length[:, None] * direction, mid + 0.5 * length[:, None] * direction], axis=1)  # (L,2,2)
+    dist = cKDTree(trails).query(np.concatenate([ends, mid[:, None]], axis=1).reshape(-1, 2))[0].reshape(n_log, 3)
+    keep = dist.min(axis=1) > TRAIL_CLEARANCE_M + radius + 0.5 * length  # conservative: the whole log off the trail
+    ends, radius = ends[keep], radius[keep]
+    if not len(ends):
+        return None
+    z = terrain.height(ends[..., 0].ravel(), ends[..., 1].ravel()).reshape(-1, 2) + radius[:, None] * 0.7
+    centers = np.concatenate([ends, z[..., None]], axis=2)
+    u, v = _perpendicular_basis(centers[:, 1] - centers[:, 0])
+    return tube_mesh(centers, radius[:, None, None] * np.ones((1, 2, 8)), u, v)
+
+
 def build_forest(preset_name: str, seed: int = 1, build_scene: bool = True) -> Forest:
     """Build the seeded site ``preset_name``: meshes, truth and (optionally) the raycasting scene."""
     preset = get_preset(preset_name)
@@ -392,82 +498,16 @@ def build_forest(preset_name: str, seed: int = 1, build_scene: bool = True) -> F
 
     meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {GROUND: terrain.mesh(), STEM: (stem_v, stem_f)}
 
-    # --- branches: thin cones leaving the stem, from branch_start up to the top ------------------
-    stem_above = np.clip(tree_height - preset.branch_start_m, 0.0, None)
-    n_branch = rng.poisson(preset.branches_per_m * stem_above)
-    owner = np.repeat(np.arange(n), n_branch)
-    if len(owner):
-        hb = preset.branch_start_m + rng.random(len(owner)) * stem_above[owner]
-        rel = hb / tree_height[owner]
-        az = rng.uniform(0, 2 * np.pi, len(owner))
-        conifer = np.array([species[k].crown == "cone" for k in owner])
-        elev = np.radians(np.where(conifer, rng.uniform(-15, 10, len(owner)), rng.uniform(15, 50, len(owner))))
-        length = preset.branch_length_m * rng.uniform(0.4, 1.0, len(owner)) * np.where(conifer, 1.2 - rel, 0.5 + 0.5 * rel)
-        direction = np.column_stack([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
-        base = np.column_stack([xy[owner] + hb[:, None] * lean_vec[owner], z_ground[owner] + hb])
-        r0 = np.clip(0.12 * radius[owner, bh_ring] * (1.2 - rel), 0.006, 0.05)
-        bc = np.stack([base, base + length[:, None] * direction], axis=1)
-        br = np.stack([r0, 0.3 * r0], axis=1)[:, :, None] * np.ones((1, 1, 6))
-        u, v = _perpendicular_basis(direction)
-        meshes[BRANCH] = tube_mesh(bc, br, u, v)
-
-    # --- foliage: porous crown shells (cones or ellipsoids) --------------------------------------
-    if True:  # leaf-off sites draw the same numbers, so everything else matches the leaf-on site
-        lat = 10
-        h = np.linspace(0.0, 1.0, lat)
-        crown_base = np.maximum(preset.crown_base_ratio * tree_height, preset.branch_start_m + 0.5)
-        crown_len = tree_height - crown_base + 0.3
-        conifer_k = np.array([s.crown == "cone" for s in species])
-        crown_r = np.where(conifer_k, 0.12, 0.22) * tree_height * rng.uniform(0.7, 1.2, n)
-        profile = np.where(conifer_k[:, None], (1 - h)[None, :] * 0.95 + 0.05 * np.sin(np.pi * h)[None, :],
-                           np.sqrt(np.clip(1 - (2 * h - 1) ** 2, 0, 1))[None, :] + 0.02)
-        fz = crown_base[:, None] + crown_len[:, None] * h[None, :]
-        fc = np.zeros((n, lat, 3))
-        fc[:, :, :2] = xy[:, None, :] + fz[:, :, None] * lean_vec[:, None, :]
-        fc[:, :, 2] = z_ground[:, None] + fz
-        fr = (crown_r[:, None] * profile)[:, :, None] * rng.uniform(0.8, 1.2, (n, lat, 16))
-        fv, ff = tube_mesh(fc, fr, ones * [1.0, 0.0, 0.0], ones * [0.0, 1.0, 0.0])
-        kept = ff[rng.random(len(ff)) < preset.foliage_keep]
-        if preset.foliage:
-            meshes[FOLIAGE] = (fv, kept)
-
-    # --- shrubs: porous ellipsoids off the trails ------------------------------------------------
-    area = preset.width_m * preset.length_m
-    n_shrub = rng.poisson(preset.shrubs_per_m2 * area)
-    if n_shrub:
-        sxy = rng.uniform([0, 0], [preset.width_m, preset.length_m], (n_shrub, 2))
-        srad = rng.uniform(0.3, 0.9, n_shrub)
-        keep = cKDTree(trails).query(sxy)[0] > TRAIL_CLEARANCE_M + srad
-        sxy, srad = sxy[keep], srad[keep]
-        lat = 7
-        h = np.linspace(0.0, 1.0, lat)
-        sh = srad * rng.uniform(1.0, 2.0, len(srad))
-        sc = np.zeros((len(sxy), lat, 3))
-        sc[:, :, :2] = sxy[:, None, :]
-        sc[:, :, 2] = terrain.height(sxy[:, 0], sxy[:, 1])[:, None] - 0.1 + sh[:, None] * h[None, :]
-        sr = (srad[:, None] * np.sqrt(np.clip(1 - h**2, 0, 1)) + 0.01)[:, :, None] * rng.uniform(0.7, 1.2, (len(sxy), lat, 10))
-        o = np.ones((len(sxy), 1))
-        sv, sf = tube_mesh(sc, sr, o * [1.0, 0.0, 0.0], o * [0.0, 1.0, 0.0])
-        meshes[SHRUB] = (sv, sf[rng.random(len(sf)) < 0.55])
-
-    # --- fallen branches and logs lying on the ground, off the trails ----------------------------
-    n_log = rng.poisson(preset.logs_per_m2 * area)
-    if n_log:
-        mid = rng.uniform([0, 0], [preset.width_m, preset.length_m], (n_log, 2))
-        llen = rng.uniform(1.0, 5.0, n_log)
-        lrad = rng.uniform(0.03, 0.18, n_log)
-        laz = rng.uniform(0, np.pi, n_log)
-        ldir = np.column_stack([np.cos(laz), np.sin(laz)])
-        ends = np.stack([mid - 0.5 * llen[:, None] * ldir, mid + 0.5 * llen[:, None] * ldir], axis=1)  # (L,2,2)
-        dist = cKDTree(trails).query(np.concatenate([ends, mid[:, None]], axis=1).reshape(-1, 2))[0].reshape(n_log, 3)
-        keep = dist.min(axis=1) > TRAIL_CLEARANCE_M + lrad + 0.5 * llen  # conservative: whole log off the trail
-        ends, lrad = ends[keep], lrad[keep]
-        if len(ends):
-            lz = terrain.height(ends[..., 0].ravel(), ends[..., 1].ravel()).reshape(-1, 2) + lrad[:, None] * 0.7
-            lc = np.concatenate([ends, lz[..., None]], axis=2)
-            d3 = lc[:, 1] - lc[:, 0]
-            u, v = _perpendicular_basis(d3)
-            meshes[LOG] = tube_mesh(lc, lrad[:, None, None] * np.ones((1, 2, 8)), u, v)
+    stems = _StemLayout(xy, z_ground, lean_vec, tree_height, species, radius[:, bh_ring])
+    branches = _branch_mesh(preset, stems, rng)
+    if branches is not None:
+        meshes[BRANCH] = branches
+    crowns = _crown_mesh(preset, stems, rng)  # drawn for leaf-off sites too, so the rest matches the leaf-on site
+    if preset.foliage:
+        meshes[FOLIAGE] = crowns
+    for cls, mesh in ((SHRUB, _shrub_mesh(preset, terrain, trails, rng)), (LOG, _log_mesh(preset, terrain, trails, rng))):
+        if mesh is not None:
+            meshes[cls] = mesh
 
     meshes = {k: (np.ascontiguousarray(v, np.float32), np.ascontiguousarray(f, np.uint32)) for k, (v, f) in meshes.items()}
     reflectivity = {GROUND: 0.25, BRANCH: 0.42, FOLIAGE: 0.30, SHRUB: 0.32, LOG: 0.38}

@@ -113,7 +113,8 @@ class Hdl32:
         tree_index[is_stem] = forest.tree_of_stem_triangle(primitive[idx][is_stem])
         reflect = np.array([forest.reflectivity.get(k, 0.3) for k in range(len(CLASS_NAMES))], np.float32)[classes]
         reflect[is_stem] = forest.stem_reflectivity[tree_index[is_stem]]
-        intensity = 255.0 * reflect * (0.3 + 0.7 * cos_incidence) + rng.standard_normal(len(idx), np.float32) * np.float32(3.0)
+        # intensity noise: uniform +-5 (sd 2.9) of 255, five times cheaper to draw than a Gaussian
+        intensity = 255.0 * reflect * (0.3 + 0.7 * cos_incidence) + (rng.random(len(idx), np.float32) - 0.5) * np.float32(10.0)
         np.clip(intensity, 0.0, 255.0, out=intensity)
 
         points = np.take(self._flat_directions32, idx, axis=0)

@@ -25,7 +25,7 @@ from sim.lidar import Hdl32, ScanHits
 from sim.odometry import OdomSeries, simulate_odometry
 from sim.trajectory import Path2D, Trajectory, path_polyline
 from slam.types import Scan
-from treeslam.config import TreeslamConfig, load_config
+from treeslam.config import TreeslamConfig, _merge, config_from_dict, load_config
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
@@ -42,8 +42,13 @@ def make_config(config_path: str | Path | None = None, **sim_overrides: Any) -> 
 
     Bad values raise ``ConfigError`` with the key path, e.g. ``sim.speed_m_s``.
     """
+    base = load_config(config_path)
     overrides = {k: v for k, v in sim_overrides.items() if v is not None}
-    return load_config(config_path, {"sim": overrides} if overrides else None)
+    if not overrides:
+        return base
+    data = base.model_dump(mode="json")
+    data["sim"] = _merge(data["sim"], overrides)
+    return config_from_dict(data, "options" if config_path is None else f"{config_path} with options")
 
 
 class Simulation:

@@ -13,6 +13,7 @@ def map_command(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder: trajectory.tum, map.ply, trees.csv, config.yaml, summary.json."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (slam: and sensors: sections)."),
     mode: Optional[str] = typer.Option(None, "--mode", help="icp (the paper's ICP mapper) or graph (GTSAM back end); default from the config."),
+    anchor: Optional[Path] = typer.Option(None, "--anchor", help="TUM trajectory (e.g. a simulation's truth/trajectory.tum): the first scan is placed at its pose, so outputs are in its frame."),
     force: bool = typer.Option(False, "--force", help="Overwrite a non-empty output folder."),
     no_trees: bool = typer.Option(False, "--no-trees", help="Skip DBH estimation on the finished map."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -25,9 +26,14 @@ def map_command(
 
     overrides = {"slam": {"mode": mode}} if mode is not None else None
     cfg = load_config(config, overrides)
+    anchor_poses = None
+    if anchor is not None:
+        from treeslam.tum import read_tum
+
+        anchor_poses = read_tum(anchor)
     folder = prepare_output_dir(out, force=force)
     with progress_bar("map", unit="scan", enabled=not quiet) as on_progress:
-        result = map_bag(bag, folder, cfg, on_progress=on_progress, estimate_trees=not no_trees)
+        result = map_bag(bag, folder, cfg, on_progress=on_progress, estimate_trees=not no_trees, anchor=anchor_poses)
     s = result.stats
     typer.echo(
         f"mapped {s.get('scans', 0)} scans at {s.get('rate_hz', 0.0):.1f} Hz ({cfg.slam.mode} mode): "

@@ -25,11 +25,11 @@ class SlamConfig(StrictModel):
     """Voxel size the scan is thinned to before registration, metres (0.3-0.5 keeps 20 Hz on 2 cores)."""
     map_voxel: float = Field(0.02, gt=0.001, le=1)
     """Voxel of the output map: one point per 2 cm voxel is the paper's one point per 8 cm^3, metres."""
-    local_map_voxel: float = Field(0.2, gt=0.02, le=5)
+    local_map_voxel: float = Field(0.3, gt=0.02, le=5)
     """Voxel of the local map that scans are registered against (one point per voxel), metres."""
     local_map_radius: float = Field(40.0, gt=5, le=500)
     """Local-map points farther than this from the vehicle (horizontally) are dropped, metres."""
-    local_map_rebuild_scans: int = Field(5, ge=1, le=100)
+    local_map_rebuild_scans: int = Field(10, ge=1, le=100)
     """The registration target (points, covariances, KdTree) is rebuilt every this many registered scans."""
     max_correspondence_distance: float = Field(1.0, gt=0, le=10)
     """ICP correspondences farther apart than this are rejected, metres."""
@@ -45,6 +45,8 @@ class SlamConfig(StrictModel):
     """Largest allowed rotational disagreement between ICP and the odometry prediction, degrees."""
     max_condition_number: float = Field(1e5, gt=1)
     """Registration whose Hessian is worse conditioned than this (degenerate geometry) falls back to odometry."""
+    max_consecutive_fallbacks: int = Field(10, ge=1)
+    """After this many fallbacks in a row the local map restarts from the current scan at the odometry pose, scans."""
     num_threads: int = Field(1, ge=1, le=64)
     """Threads small_gicp may use for downsampling, covariances and registration (1: on a shared 2-core machine more threads only wait)."""
     map_update_every: int = Field(1, ge=1)

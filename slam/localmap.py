@@ -68,12 +68,13 @@ class VoxelMap:
         """Add world-frame points (N,3); each voxel keeps the first point it received."""
         if len(points_world) == 0:
             return
-        idx = np.floor(np.asarray(points_world) / self.voxel).astype(np.int64) + _KEY_OFFSET
+        points_world = np.asarray(points_world, np.float32)  # keys from the stored values: no boundary flips later
+        idx = np.floor(points_world / self.voxel).astype(np.int64) + _KEY_OFFSET
         keys = _tile_major_keys(np.clip(idx, 0, (1 << _KEY_BITS) - 1))
         order = np.argsort(keys)  # one (SIMD) sort: grouped by tile, then by voxel
         keys = keys[order]
         first = np.r_[True, keys[1:] != keys[:-1]]  # any one point per voxel within a scan
-        keys, points = keys[first], np.asarray(points_world, np.float32)[order[first]]
+        keys, points = keys[first], points_world[order[first]]
         tiles = keys >> _LOCAL_BITS
         bounds = np.flatnonzero(np.diff(tiles)) + 1
         for start, stop in zip(np.r_[0, bounds], np.r_[bounds, len(tiles)]):  # a few dozen tiles per scan
@@ -183,6 +184,31 @@ class LocalMap:
         keys = voxel_keys(points_world, OVERLAP_VOXEL_M)
         pos = np.clip(np.searchsorted(self._coarse_keys, keys), 0, len(self._coarse_keys) - 1)
         return float(np.mean(self._coarse_keys[pos] == keys))
+
+    def points(self) -> np.ndarray:
+        """The local map's points (world frame), float32 (M,3)."""
+        return self._points.points()
+
+    def state(self) -> dict:
+        """Plain data to resume from: the map points, the current target's points and the rebuild counter."""
+        target = np.zeros((0, 3)) if self._target is None else np.asarray(self._target.points())[:, :3].copy()
+        return {"points": self._points.points().copy(), "target": target, "since_rebuild": self._since_rebuild, "inserted": self.inserted}
+
+    def restore(self, state: dict) -> None:
+        """Refill from ``state()``: the same points and the same registration target as when it was taken."""
+        import small_gicp
+
+        self._points = VoxelMap(self.voxel, merge_every_points=1 << 30)
+        self._points.insert(state["points"])
+        self.inserted, self._since_rebuild = int(state["inserted"]), int(state["since_rebuild"])
+        self._target = self._tree = None
+        self._coarse_keys = np.zeros(0, np.int64)
+        if len(state["target"]):
+            cloud = small_gicp.PointCloud(np.asarray(state["target"], np.float64))
+            tree = small_gicp.KdTree(cloud)
+            small_gicp.estimate_covariances(cloud, tree, num_neighbors=self.num_neighbors, num_threads=self.num_threads)
+            self._target, self._tree = cloud, tree
+            self._coarse_keys = np.unique(voxel_keys(np.asarray(state["target"]), OVERLAP_VOXEL_M))
 
     @property
     def target(self):

@@ -83,12 +83,15 @@ def run_events(pipeline: Pipeline, events: Iterable[tuple[str, float, object]], 
     return {"scan_time_median_s": float(np.median(arr)), "scan_time_p99_s": float(np.percentile(arr, 99)), "scan_time_total_s": float(arr.sum())}
 
 
-def map_bag(bag_path: str | Path, out: str | Path, config, on_progress: ProgressCallback | None = None, estimate_trees: bool = True) -> MapResult:
-    """Map a bag into ``out`` (an existing, prepared folder); partial runs still write, marked incomplete."""
+def map_bag(bag_path: str | Path, out: str | Path, config, on_progress: ProgressCallback | None = None, estimate_trees: bool = True,
+            anchor: tuple[np.ndarray, np.ndarray] | None = None) -> MapResult:
+    """Map a bag into ``out`` (an existing, prepared folder); partial runs still write, marked incomplete.
+
+    ``anchor`` (stamps, poses) places the first scan (see ``Pipeline``)."""
     from slam.bag import BagStats, bag_extrinsics, bag_info, read_events
 
     info = bag_info(bag_path, config.sensors)
-    pipeline = Pipeline(config, bag_extrinsics(info, config.sensors))
+    pipeline = Pipeline(config, bag_extrinsics(info, config.sensors), anchor=anchor)
     bag_stats = BagStats()
     timing: dict = {}
     complete = False

@@ -81,6 +81,19 @@ class MotionPrior:
         """Constant-velocity model: body angular velocity (rad/s)."""
         self.last_sources = ("cv", "cv")
 
+    def state(self) -> dict:
+        """Plain data (lists and arrays) to resume from: the buffered rates and the constant-velocity model."""
+        series = {name: (list(getattr(self, name).t), [v.copy() for v in getattr(self, name).v]) for name in ("gyro", "odom_velocity", "odom_rate")}
+        return {"series": series, "cv_linear": self.cv_linear.copy(), "cv_angular": self.cv_angular.copy()}
+
+    def restore(self, state: dict) -> None:
+        for name, (t, v) in state["series"].items():
+            series = _Series()
+            series.t.extend(t)
+            series.v.extend(v)
+            setattr(self, name, series)
+        self.cv_linear, self.cv_angular = np.asarray(state["cv_linear"]), np.asarray(state["cv_angular"])
+
     def add_imu(self, sample: ImuSample) -> None:
         self.gyro.add(sample.stamp, self.R_base_imu @ sample.angular_velocity)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slam.backend import make_backend
+from slam.backend import OdometryBackend, make_backend
 from slam.deskew import deskew_scan
 from slam.frame import Extrinsics, Frame
 from slam.localmap import LocalMap, VoxelMap, voxel_downsample
@@ -28,9 +28,14 @@ from slam.motion import MotionPrior
 from slam.registration import preprocess, register_scan
 from slam.types import ImuSample, OdomSample, Scan, TreeRecord
 from treeslam.geometry import invert_se3, se3_from_quat, transform_points
+from treeslam.errors import TreeslamError
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
+
+
+class StateError(TreeslamError):
+    """A checkpoint cannot be restored into this pipeline."""
 
 
 @dataclass(frozen=True)
@@ -63,11 +68,36 @@ class MapResult:
     """The DBH library's full per-tree results (``dbh.estimate.TreeDbh``), what ``trees.csv`` holds."""
 
 
+@dataclass
+class PipelineState:
+    """Everything a ``Pipeline`` needs to resume (picklable plain data; the GICP target is rebuilt on restore)."""
+
+    version: int
+    mode: str
+    counters: dict
+    T_prev: np.ndarray | None
+    t_prev: float | None
+    recent_odom: list
+    motion: dict
+    local_map: dict
+    map_points: np.ndarray
+    clouds: list
+    backend: object
+    trees: list
+    consecutive_fallbacks: int = 0
+
+
+STATE_VERSION = 1
+
+
 class Pipeline:
     """Transport-free SLAM: feed it time-ordered ``handle_*`` calls, then ``finish()``."""
 
-    def __init__(self, config, extrinsics: Extrinsics | None = None) -> None:
+    def __init__(self, config, extrinsics: Extrinsics | None = None, anchor: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """``anchor`` (stamps (N,), poses (N,4,4)), e.g. a simulator's truth trajectory or a GNSS fix: the first
+        scan is placed at the anchor's pose at its stamp, so the map is in the anchor's frame (else the odometry frame)."""
         self.config = config
+        self.anchor = anchor
         self.extrinsics = extrinsics or Extrinsics.from_sensors(config.sensors)
         slam = config.slam
         self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3])
@@ -82,6 +112,7 @@ class Pipeline:
         self._recent_odom: list[OdomSample] = []  # until the first scan: to place it in the odometry frame
         self._T_prev: np.ndarray | None = None
         self._t_prev: float | None = None
+        self._consecutive_fallbacks = 0
         self._trees: list[TreeRecord] = []
 
     # --- sensor input -----------------------------------------------------------------------------
@@ -106,7 +137,12 @@ class Pipeline:
         return ScanResult(stamp, pose.copy(), "skipped", reason)
 
     def _initial_pose(self, stamp: float) -> np.ndarray:
-        """The first scan's pose: the odometry pose at ``stamp`` (the map frame is the odometry frame), else the origin."""
+        """The first scan's pose: the anchor's at ``stamp``, else the odometry pose (the map frame is the odometry frame), else the origin."""
+        if self.anchor is not None:
+            from treeslam.geometry import interpolate_poses
+
+            stamps, poses = self.anchor
+            return interpolate_poses(np.asarray(stamps, float), np.asarray(poses, float), np.array([stamp]))[0]
         if not self._recent_odom:
             return np.eye(4)
         before = [o for o in self._recent_odom if o.stamp <= stamp]
@@ -148,15 +184,24 @@ class Pipeline:
         clock = self._lap("preprocess", clock)
 
         status, reason, information = "ok", "", None
-        if len(self.local_map) == 0:
+        if self.local_map.inserted == 0:
             T = T_pred
         else:
             reg = register_scan(self.local_map, source, T_pred, slam, slam.num_threads)
             T, information = reg.T_world_base, reg.information
+            if not reg.converged:
+                self.counters["registration_max_iterations"] += 1
             if not reg.ok:
                 status, reason = "odometry_fallback", reg.reason
                 self.counters["fallbacks"] += 1
                 self.counters[f"fallback_{reg.reason}"] += 1
+        self._consecutive_fallbacks = self._consecutive_fallbacks + 1 if status != "ok" else 0
+        if self._consecutive_fallbacks >= slam.max_consecutive_fallbacks:
+            # lost: start a fresh local map from this scan at the odometry pose (the output map still never gets it)
+            self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
+            self.local_map.insert(transform_points(T, np.asarray(source.points())[:, :3]), T[:3, 3])
+            self.counters["local_map_resets"] += 1
+            self._consecutive_fallbacks = 0
         clock = self._lap("register", clock)
         if status == "ok":
             self.counters["registered"] += 1
@@ -189,6 +234,52 @@ class Pipeline:
         now = time.perf_counter()
         self.timings[stage] += now - since
         return now
+
+    # --- checkpoints -----------------------------------------------------------------------------
+    def state(self) -> PipelineState:
+        """A resumable snapshot for the service's crash-safe checkpoints.
+
+        icp mode saves the back end's poses; a graph back end must offer ``state()`` itself
+        (otherwise ``restore`` refuses and the service starts a fresh map).
+        """
+        backend_state = self.backend.state() if hasattr(self.backend, "state") else None
+        if backend_state is None and isinstance(self.backend, OdometryBackend):
+            backend_state = self.backend.trajectory()
+        return PipelineState(
+            version=STATE_VERSION, mode=self.config.slam.mode, counters=dict(self.counters),
+            T_prev=None if self._T_prev is None else self._T_prev.copy(), t_prev=self._t_prev,
+            recent_odom=list(self._recent_odom), motion=self.motion.state(),
+            local_map=self.local_map.state(),
+            map_points=self.map.points().copy(), clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
+            consecutive_fallbacks=self._consecutive_fallbacks,
+        )
+
+    def restore(self, state: PipelineState) -> None:
+        """Resume from ``state()`` of a pipeline with the same mode; raises ``StateError`` otherwise."""
+        if not isinstance(state, PipelineState) or state.version != STATE_VERSION:
+            raise StateError("the checkpoint is not a pipeline state of this version")
+        if state.mode != self.config.slam.mode:
+            raise StateError(f"the checkpoint was made in {state.mode} mode, this pipeline runs {self.config.slam.mode} mode")
+        if isinstance(self.backend, OdometryBackend):
+            stamps, poses = state.backend
+            self.backend = OdometryBackend()
+            for stamp, pose in zip(stamps, poses):
+                self.backend._stamps.append(float(stamp))
+                self.backend._poses.append(np.asarray(pose))
+        elif hasattr(self.backend, "restore") and state.backend is not None:
+            self.backend.restore(state.backend)
+        else:
+            raise StateError("the graph back end cannot be restored from a checkpoint")
+        self.counters = Counter(state.counters)
+        self._T_prev, self._t_prev = state.T_prev, state.t_prev
+        self._recent_odom = list(state.recent_odom)
+        self.motion.restore(state.motion)
+        self.local_map.restore(state.local_map)
+        self.map = VoxelMap(self.config.slam.map_voxel)
+        self.map.insert(state.map_points)
+        self._clouds = list(state.clouds)
+        self._trees = list(state.trees)
+        self._consecutive_fallbacks = int(state.consecutive_fallbacks)
 
     # --- queries ------------------------------------------------------------------------------------
     def trees(self) -> list[TreeRecord]:

@@ -30,9 +30,11 @@ class Registration:
     """6x6 Hessian [rot, trans] at convergence; None when registration was rejected."""
     ok: bool
     reason: str
-    """Empty when ok; otherwise why it was rejected (``no_overlap``, ``too_few_inliers``, ``jump``, ``degenerate``, ``not_converged``, ``diverged``)."""
+    """Empty when ok; otherwise why it was rejected (``no_overlap``, ``too_few_inliers``, ``jump``, ``degenerate``, ``diverged``)."""
     inlier_fraction: float
     iterations: int
+    converged: bool = True
+    """False when ICP stopped at ``max_iterations`` (the pose is kept when every other check passes)."""
 
 
 def preprocess(points_base: np.ndarray, voxel: float, num_threads: int = 1):
@@ -52,7 +54,7 @@ def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig
     """Register a preprocessed scan (base frame) against the local map starting from the prediction.
 
     Rejections fall back to the prediction: too little overlap with the local map at the predicted pose
-    (checked before ICP), fewer inliers than ``min_inlier_fraction``, no convergence,
+    (checked before ICP), fewer inliers than ``min_inlier_fraction``, non-finite results,
     a pose farther from the prediction than ``max_jump_*`` allows, or a Hessian whose condition number
     exceeds ``max_condition_number`` (a corridor, a wall: a direction ICP cannot observe).
     """
@@ -92,8 +94,6 @@ def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig
             eig = np.linalg.eigvalsh(H)
             if eig[0] <= 0 or eig[-1] / eig[0] > config.max_condition_number:
                 reason = "degenerate"
-            elif not result.converged:
-                reason = "not_converged"
     if reason:
         return Registration(np.asarray(T_predicted, float), None, False, reason, inlier_fraction, int(result.iterations))
-    return Registration(T, H, True, "", inlier_fraction, int(result.iterations))
+    return Registration(T, H, True, "", inlier_fraction, int(result.iterations), bool(result.converged))

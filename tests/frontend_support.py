@@ -174,74 +174,43 @@ def pointcloud2(ts, stamp: float, fields: list[tuple[str, str, np.ndarray]], fra
     )
 
 
-def scan_msg(ts, scan: Scan):
-    return pointcloud2(ts, scan.stamp, [
-        ("x", "f4", scan.points[:, 0]), ("y", "f4", scan.points[:, 1]), ("z", "f4", scan.points[:, 2]),
-        ("intensity", "f4", scan.intensity), ("ring", "u2", scan.ring), ("time", "f4", scan.times),
-    ], frame=scan.frame_id)
-
-
-def imu_msg(ts, s: ImuSample):
-    g = ts.types
-    V, Q = g["geometry_msgs/msg/Vector3"], g["geometry_msgs/msg/Quaternion"]
-    return g["sensor_msgs/msg/Imu"](
-        header=_header(ts, s.stamp, s.frame_id), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0),
-        orientation_covariance=np.array([-1.0] + [0.0] * 8), angular_velocity=V(*s.angular_velocity),
-        angular_velocity_covariance=np.zeros(9), linear_acceleration=V(*s.linear_acceleration), linear_acceleration_covariance=np.zeros(9),
-    )
-
-
-def odom_msg(ts, s: OdomSample):
-    g = ts.types
-    V, Q, P = g["geometry_msgs/msg/Vector3"], g["geometry_msgs/msg/Quaternion"], g["geometry_msgs/msg/Point"]
-    pose = g["geometry_msgs/msg/PoseWithCovariance"](pose=g["geometry_msgs/msg/Pose"](position=P(*s.position), orientation=Q(*s.orientation_xyzw)), covariance=np.zeros(36))
-    twist = g["geometry_msgs/msg/TwistWithCovariance"](twist=g["geometry_msgs/msg/Twist"](linear=V(*s.linear_velocity), angular=V(*s.angular_velocity)), covariance=np.zeros(36))
-    return g["nav_msgs/msg/Odometry"](header=_header(ts, s.stamp, s.frame_id), child_frame_id=s.child_frame_id, pose=pose, twist=twist)
-
-
 def write_bag(path: Path, drive: Drive, fmt: str = "ros2", with_imu: bool = True, with_odom: bool = True, tf_static: bool = True, scan_override=None) -> Path:
-    """Write a drive as a ROS1 .bag (fmt 'ros1') or ROS2 bag ('ros2' sqlite3, 'mcap').
+    """Write a drive as a ROS1 .bag (fmt 'ros1') or ROS2 bag ('ros2' sqlite3, 'mcap') with the simulator's encoders.
 
-    ``scan_override(i, msg) -> msg`` may replace a scan message (to corrupt one).
+    Unlike ``sim.bag.BagWriter`` it can leave topics out and ``scan_override(i, msg) -> msg`` may replace
+    a scan message (to corrupt one).
     """
-    ts = typestore()
-    topics = [("/velodyne_points", "sensor_msgs/msg/PointCloud2")]
-    if with_imu:
-        topics.append(("/imu/data", "sensor_msgs/msg/Imu"))
-    if with_odom:
-        topics.append(("/odometry/wheel", "nav_msgs/msg/Odometry"))
+    from sim.rosmsg import imu_to_ros, odom_to_ros, scan_to_ros, tf_static_to_ros
+    from sim.rosmsg import typestore as sim_typestore
+
+    ts = sim_typestore("ros1" if fmt == "ros1" else "ros2")
+    topics = {"/velodyne_points": "sensor_msgs/msg/PointCloud2"}
     records = []  # (ns, topic, msg)
     for i, s in enumerate(drive.scans):
-        msg = scan_msg(ts, s)
-        if scan_override is not None:
-            msg = scan_override(i, msg)
-        records.append((int(s.t_end * 1e9), "/velodyne_points", msg))
+        msg = scan_to_ros(s, ts)
+        records.append((int(s.t_end * 1e9), "/velodyne_points", msg if scan_override is None else scan_override(i, msg)))
     if with_imu:
-        records += [(int(m.stamp * 1e9), "/imu/data", imu_msg(ts, m)) for m in drive.imu]
+        topics["/imu/data"] = "sensor_msgs/msg/Imu"
+        records += [(int(m.stamp * 1e9), "/imu/data", imu_to_ros(m, ts)) for m in drive.imu]
     if with_odom:
-        records += [(int(m.stamp * 1e9), "/odometry/wheel", odom_msg(ts, m)) for m in drive.odom]
+        topics["/odometry/wheel"] = "nav_msgs/msg/Odometry"
+        records += [(int(m.stamp * 1e9), "/odometry/wheel", odom_to_ros(m, ts)) for m in drive.odom]
     if tf_static:
-        g = ts.types
-        tf = g["geometry_msgs/msg/TransformStamped"](
-            header=_header(ts, drive.scans[0].stamp, "base_link"), child_frame_id="velodyne",
-            transform=g["geometry_msgs/msg/Transform"](translation=g["geometry_msgs/msg/Vector3"](0.0, 0.0, LIDAR_HEIGHT), rotation=g["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)),
-        )
-        records.append((int(drive.scans[0].stamp * 1e9) - 1, "/tf_static", g["tf2_msgs/msg/TFMessage"](transforms=[tf])))
-        topics.append(("/tf_static", "tf2_msgs/msg/TFMessage"))
+        topics["/tf_static"] = "tf2_msgs/msg/TFMessage"
+        T_base_lidar = se3(np.eye(3), [0, 0, LIDAR_HEIGHT])
+        records.append((int(drive.scans[0].stamp * 1e9) - 1, "/tf_static", tf_static_to_ros(ts, drive.scans[0].stamp, [("base_link", "velodyne", T_base_lidar)])))
     records.sort(key=lambda r: r[0])
     if fmt == "ros1":
         from rosbags.rosbag1 import Writer
 
-        with Writer(path) as writer:
-            conns = {t: writer.add_connection(t, mt, typestore=ts) for t, mt in topics}
-            for ns, topic, msg in records:
-                writer.write(conns[topic], ns, ts.serialize_ros1(msg, dict(topics)[topic]))
-        return path
-    from rosbags.rosbag2 import StoragePlugin, Writer
+        writer, serialize = Writer(path), ts.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
 
-    plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
-    with Writer(path, version=9, storage_plugin=plugin) as writer:
-        conns = {t: writer.add_connection(t, mt, typestore=ts) for t, mt in topics}
+        writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3)
+        serialize = ts.serialize_cdr
+    with writer:
+        conns = {t: writer.add_connection(t, mt, typestore=ts) for t, mt in topics.items()}
         for ns, topic, msg in records:
-            writer.write(conns[topic], ns, ts.serialize_cdr(msg, dict(topics)[topic]))
+            writer.write(conns[topic], ns, serialize(msg, topics[topic]))
     return path

@@ -32,7 +32,6 @@ def test_unknown_methods_and_bad_values_are_rejected():
         DbhConfig(voting="V_mode")
     with pytest.raises(ValidationError):
         DbhConfig(slice_thickness_m=0.0)
-    import sim  # noqa: F401  (sim must be imported before treeslam.config while sim/__init__ imports sim.run)
     from treeslam.config import load_config
 
     with pytest.raises(ConfigError, match="dbh.cylinder"):
@@ -131,3 +130,13 @@ def test_a_stem_among_branches_is_measured_or_refused_never_blown_up(rng):
     for cfg in (DbhConfig(), DbhConfig(axis="A_LLS", cylinder="C_NLSN")):
         result = estimate_trees(cloud, [TreeBox(1, -1.5, -1.5, -1, 1.5, 1.5, 4)], GroundModel.flat_ground(0.0), cfg)[0]
         assert result.status == "fit_failed" or abs(result.dbh_m - 0.20) < 0.03, result
+
+
+def test_configs_dbh_yaml_spells_out_the_defaults():
+    from pathlib import Path
+
+    import yaml
+
+    data = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "dbh.yaml").read_text())
+    assert DbhConfig.model_validate(data["dbh"]) == DbhConfig()
+    assert set(data["dbh"]) == set(DbhConfig.model_fields)

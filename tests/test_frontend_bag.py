@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -71,19 +72,11 @@ def test_empty_bag_is_an_input_error(tmp_path):
 
 
 def test_out_of_order_and_undecodable_messages_are_counted_not_fatal(tmp_path, drive):
-    from frontend_support import typestore
-
-    ts = typestore()
-
     def corrupt(i, msg):
         if i == 3:  # a cloud whose data is shorter than its header says
-            fields = {k: getattr(msg, k) for k in ("header", "height", "width", "fields", "is_bigendian", "point_step", "row_step", "is_dense")}
-            return ts.types["sensor_msgs/msg/PointCloud2"](**fields, data=msg.data[:100])
+            return replace(msg, data=msg.data[:100])
         if i == 6:  # a stamp older than the previous scan's
-            hdr = msg.header
-            stamp = ts.types["builtin_interfaces/msg/Time"](sec=hdr.stamp.sec - 5, nanosec=hdr.stamp.nanosec)
-            fields = {k: getattr(msg, k) for k in ("height", "width", "fields", "is_bigendian", "point_step", "row_step", "is_dense", "data")}
-            return ts.types["sensor_msgs/msg/PointCloud2"](header=ts.types["std_msgs/msg/Header"](stamp=stamp, frame_id=hdr.frame_id), **fields)
+            return replace(msg, header=replace(msg.header, stamp=replace(msg.header.stamp, sec=msg.header.stamp.sec - 5)))
         return msg
 
     path = write_bag(tmp_path / "d.bag", drive, fmt="ros1", scan_override=corrupt)
@@ -94,18 +87,14 @@ def test_out_of_order_and_undecodable_messages_are_counted_not_fatal(tmp_path, d
     assert kinds.count("scan") == len(drive.scans) - 2
 
 
-def test_corrupted_and_empty_clouds_and_missing_imu_still_map(tmp_path, drive):
-    from frontend_support import pointcloud2, typestore
-
-    ts = typestore()
+def test_corrupted_and_empty_clouds_and_missing_imu_still_map(tmp_path):
     longer = simulate_drive(duration=3.0, speed=1.0, azimuth_step_deg=0.8)
 
     def corrupt(i, msg):
-        if i == 10:
-            return pointcloud2(ts, longer.scans[i].stamp, [("x", "f4", np.zeros(0)), ("y", "f4", np.zeros(0)), ("z", "f4", np.zeros(0))])
-        if i == 20:
-            fields = {k: getattr(msg, k) for k in ("header", "height", "width", "fields", "is_bigendian", "point_step", "row_step", "is_dense")}
-            return ts.types["sensor_msgs/msg/PointCloud2"](**fields, data=msg.data[:1000])
+        if i == 10:  # an empty cloud
+            return replace(msg, width=0, row_step=0, data=np.zeros(0, np.uint8))
+        if i == 20:  # a truncated one
+            return replace(msg, data=msg.data[:1000])
         return msg
 
     path = write_bag(tmp_path / "d.bag", longer, fmt="ros1", with_imu=False, scan_override=corrupt)

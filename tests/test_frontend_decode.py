@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from frontend_support import imu_msg, odom_msg, pointcloud2, typestore
+from frontend_support import pointcloud2, typestore
+from sim.rosmsg import imu_to_ros, odom_to_ros
 from slam.decode import DecodeError, imu_from_ros, odom_from_ros, scan_from_ros
 from slam.types import ImuSample, OdomSample
 
@@ -97,13 +98,13 @@ def test_malformed_clouds_raise_one_line_errors(rng):
 
 def test_imu_and_odometry_round_trip():
     imu = ImuSample(STAMP, np.array([0.01, -0.02, 0.3]), np.array([0.1, 0.2, 9.8]), None, "imu_link")
-    back = imu_from_ros(_cdr_round_trip(imu_msg(TS, imu), "sensor_msgs/msg/Imu"))
+    back = imu_from_ros(_cdr_round_trip(imu_to_ros(imu, TS), "sensor_msgs/msg/Imu"))
     assert back.stamp == pytest.approx(STAMP, abs=1e-6) and back.orientation_xyzw is None and back.frame_id == "imu_link"
     np.testing.assert_allclose(back.angular_velocity, imu.angular_velocity)
     np.testing.assert_allclose(back.linear_acceleration, imu.linear_acceleration)
     q = np.array([0.0, 0.0, np.sin(0.2), np.cos(0.2)])
     odom = OdomSample(STAMP, np.array([1.0, 2.0, 0.1]), q, np.array([0.9, 0.0, 0.0]), np.array([0.0, 0.0, 0.05]))
-    back = odom_from_ros(_cdr_round_trip(odom_msg(TS, odom), "nav_msgs/msg/Odometry"))
+    back = odom_from_ros(_cdr_round_trip(odom_to_ros(odom, TS), "nav_msgs/msg/Odometry"))
     np.testing.assert_allclose(back.position, odom.position)
     np.testing.assert_allclose(back.orientation_xyzw, q)
     np.testing.assert_allclose(back.linear_velocity, odom.linear_velocity)

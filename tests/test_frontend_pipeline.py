@@ -67,12 +67,33 @@ def test_a_garbage_scan_falls_back_to_odometry_and_stays_out_of_the_maps(mature_
     pipeline, results = _run(events[:k])
     voxels_before, map_before = len(pipeline.local_map), len(pipeline.map)
     out = pipeline.handle_scan(events[k][1], garbage)
-    assert out.status == "odometry_fallback" and out.reason in {"no_overlap", "too_few_inliers", "jump", "degenerate", "not_converged"}
+    assert out.status == "odometry_fallback" and out.reason in {"no_overlap", "too_few_inliers", "jump", "degenerate"}
     assert pipeline.stats()["fallbacks"] == 1
     assert len(pipeline.map) == map_before and len(pipeline.local_map) <= voxels_before + 0
     # the fallback pose is the odometry prediction: close to where the vehicle went
     step = np.linalg.norm(out.T_world_base[:3, 3] - results[-1].T_world_base[:3, 3])
     assert 0.05 < step < 0.2
+
+
+def test_a_lost_front_end_restarts_its_local_map_and_recovers(mature_drive):
+    """Ten garbage sweeps in a row: each falls back, then the local map restarts; real sweeps register again."""
+    from slam.types import Scan
+
+    _, events = mature_drive
+    scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
+    start, stop = scan_idx[5], scan_idx[40]
+    rng = np.random.default_rng(1)
+    garbage = set(scan_idx[10:20])
+    fed = []
+    for i, (kind, t, msg) in enumerate(events[: stop + 1]):
+        if i in garbage:
+            msg = Scan(msg.stamp, rng.uniform(-30, 30, (len(msg), 3)).astype(np.float32), msg.times)
+        fed.append((kind, t, msg))
+    pipeline, results = _run(fed)
+    stats = pipeline.stats()
+    assert stats["fallbacks"] >= 10 and stats["local_map_resets"] >= 1
+    assert [r.status for r in results[-5:]] == ["ok"] * 5
+    assert len(pipeline.map) > 0
 
 
 def test_information_matrix_is_weak_along_a_corridor():
@@ -129,6 +150,16 @@ def test_map_command_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
     assert _cli(["map", str(tmp_path / "missing.bag"), "--out", str(tmp_path / "o2"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("treeslam: error: bag not found") and len(err.splitlines()) == 1
+    # --anchor puts the map in the truth's frame: poses match the truth without any alignment
+    from treeslam.geometry import interpolate_poses
+    from treeslam.tum import write_tum
+
+    write_tum(tmp_path / "truth.tum", drive.truth_stamps, drive.truth_poses)
+    assert _cli(["map", str(bag), "--out", str(tmp_path / "anchored"), "--no-trees", "--quiet", "--anchor", str(tmp_path / "truth.tum")]) == 0
+    stamps, poses = read_tum(tmp_path / "anchored" / "trajectory.tum")
+    truth = interpolate_poses(drive.truth_stamps, drive.truth_poses, stamps)
+    np.testing.assert_allclose(poses[0], truth[0], atol=1e-6)
+    assert np.abs(poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.1
 
 
 def test_interrupted_run_writes_what_it_has_marked_incomplete(tmp_path):
@@ -171,3 +202,31 @@ def test_graph_mode_rebuilds_the_map_from_the_back_ends_final_poses(mature_drive
     for stamp, cloud in pipeline._clouds:
         expected.insert(transform_points(by_stamp[stamp], cloud.astype(np.float64)))
     np.testing.assert_array_equal(result.map_points, expected.points())
+
+
+def test_checkpoint_and_restore_continue_exactly_where_the_run_stopped(mature_drive):
+    """A pipeline restored from ``state()`` (through pickle, as the service stores it) gives the same poses."""
+    import pickle
+
+    _, events = mature_drive
+    events = events[: len(events) // 3]
+    half = len(events) // 2
+    straight, straight_results = _run(events)
+    first, _ = _run(events[:half])
+    resumed = Pipeline(load_config())
+    resumed.restore(pickle.loads(pickle.dumps(first.state())))
+    later = []
+    for kind, t, msg in events[half:]:
+        if kind == "scan":
+            later.append(resumed.handle_scan(t, msg))
+        elif kind == "imu":
+            resumed.handle_imu(t, msg)
+        else:
+            resumed.handle_odom(t, msg)
+    assert later and resumed.stats()["scans"] == straight.stats()["scans"]
+    for a, b in zip(later, straight_results[-len(later):]):
+        np.testing.assert_allclose(a.T_world_base, b.T_world_base, atol=1e-6)
+    from slam.pipeline import StateError
+
+    with pytest.raises(StateError, match="mode"):
+        Pipeline(load_config(overrides={"slam": {"mode": "graph"}})).restore(first.state())

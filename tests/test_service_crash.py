@@ -16,6 +16,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from service.client import TreeClient
@@ -128,6 +129,18 @@ def test_kill_9_then_restart_loses_no_published_tree(tmp_path):
                 assert stored[tree_id] == tree  # the very payload that was published
         status = client.status()
         assert status["tree_seq"] >= max(t["seq"] for t in before.values())
+        assert status["state"]["resumed"], "the pipeline checkpoint was not restored"
+
+        # mapping goes on from the checkpoint: new updates keep the ids of the trees already published
+        seq_at_restart = status["tree_seq"]
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and client.status()["tree_seq"] <= seq_at_restart:
+            time.sleep(0.3)
+        after = client.query()
+        assert max(t["seq"] for t in after) > seq_at_restart, "no tree update after the restart"
+        xy = np.array([[t["x"], t["y"]] for t in after])
+        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
+        assert gaps.min() > 0.3, "a tree was published again under a new id after the restart"
 
         stop.set()
         publisher.join(timeout=30)

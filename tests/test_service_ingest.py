@@ -104,7 +104,11 @@ def live(request):
     keys = config.service.input.keys(config.sensors.topics)
     # the concrete key a ROS 2 publisher would use (rmw_zenoh appends the type hash)
     keys = {k: v.replace("/**", f"/{HASH}") for k, v in keys.items()}
-    time.sleep(0.5)  # let the two sessions exchange declarations
+    # wait until the service's subscribers are known to the publishing session, so nothing is lost
+    probes = [publisher.declare_publisher(key) for key in keys.values()]
+    assert _wait(lambda: all(p.matching_status.matching for p in probes), timeout=15.0)
+    for probe in probes:
+        probe.undeclare()
     yield style, core, publisher, keys, poses
     sub.undeclare()
     publisher.close()

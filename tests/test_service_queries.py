@@ -175,3 +175,18 @@ def test_trees_command_prints_the_table_of_a_running_service(service, known_tree
     assert [int(line.split()[0]) for line in lines[1:-1]] == expected
     bad = subprocess.run(args[:-2] + ["--max-dbh", "0.1", "--connect", f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "min_dbh is larger than max_dbh" in bad.stderr
+
+
+def test_incremental_snapshots_equal_a_full_rebuild(rng):
+    from service.trees import TreeSnapshot, TreeStore, parse_tree_query
+
+    store = TreeStore()
+    for _ in range(30):  # updates of existing trees and new ids, in random order
+        ids = rng.integers(0, 200, 15)
+        store.apply([TreeRecord(int(i), *rng.uniform(-20, 20, 2), 0.0, float(rng.choice([np.nan, rng.uniform(0.1, 0.6)])), 0.01, str(rng.choice(["ok", "tentative"])), 1, 0.0) for i in ids])
+    snap = store.snapshot()
+    rebuilt = TreeSnapshot(snap.payloads)
+    assert np.array_equal(snap.ids, rebuilt.ids) and np.array_equal(snap.xy, rebuilt.xy)
+    assert np.array_equal(snap.dbh, rebuilt.dbh, equal_nan=True) and list(snap.status) == list(rebuilt.status)
+    query = parse_tree_query({"near": "0,0", "radius": "12", "min_dbh": "0.2", "status": "ok"})
+    assert snap.select(query, 1000) == rebuilt.select(query, 1000) and snap.seq == store.seq == 30 * 15

@@ -76,3 +76,32 @@ def test_configs_sim_yaml_spells_out_the_defaults():
     assert load_config(root / "configs" / "sim.yaml") == TreeslamConfig()
     quiet = load_config(root / "configs" / "sim-quiet.yaml").sim
     assert quiet.lidar.range_sigma_m == 0.0 and quiet.imu.accel_bias_sigma == 0.0 and quiet.odom.slip_flat == 0.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"site": "pine"}, "unknown site preset 'pine'"),
+        ({"site": "mature", "duration": 0.0}, "sim.duration_s"),
+        ({"site": "mature", "speed": -1.0}, "sim.speed_m_s"),
+        ({"site": "mature", "trajectory": "spiral"}, "sim.trajectory"),
+        ({"site": "mature", "duration": 1.0, "scan_stride": 0}, "scan_stride must be >= 1"),
+    ],
+)
+def test_library_bad_input_raises_config_error(kwargs, message):
+    from sim import truth_map
+    from treeslam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(")) as info:
+        truth_map(**kwargs)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("first", ["treeslam.config", "sim.run", "treeslam.cli"])
+def test_any_import_order_works(first):
+    """treeslam.config imports sim.config: importing either first must not be circular."""
+    import subprocess
+    import sys
+
+    code = f"import {first}; from treeslam.config import load_config; from sim import truth_map, Simulation"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).returncode == 0

@@ -206,8 +206,11 @@ class GraphBackend:
             changed_ids, loop_closed = self._landmark_factors(k, guess, stamp, graph, values)
         started = time.perf_counter()
         self.isam.update(graph, values)
-        for _ in range(cfg.isam2.extra_iterations + (3 if loop_closed else 0)):
+        for _ in range(cfg.isam2.extra_iterations):
             self.isam.update()
+        for _ in range(cfg.isam2.loop_iterations if loop_closed else 0):
+            # a closure moves much of the map: relinearise now (robust weights follow the new residuals)
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
         self.estimate = self.isam.calculateEstimate()
         self.update_seconds.append(time.perf_counter() - started)
         self._refresh()

@@ -119,12 +119,14 @@ class LoopConfig(StrictModel):
 class Isam2Config(StrictModel):
     """ISAM2 solver parameters."""
 
-    relinearize_threshold: float = Field(0.05, gt=0)
-    """Relinearise a variable when its delta exceeds this (tangent-space units)."""
-    relinearize_skip: int = Field(1, ge=1)
-    """Check for relinearisation every this many updates."""
-    extra_iterations: int = Field(1, ge=0)
-    """Extra ISAM2 updates without new factors after a loop closure."""
+    relinearize_threshold: float = Field(0.1, gt=0)
+    """Relinearise a variable when its delta exceeds this (tangent-space units: rad, m)."""
+    relinearize_skip: int = Field(10, ge=1)
+    """Check for relinearisation every this many updates (GTSAM's default)."""
+    extra_iterations: int = Field(0, ge=0)
+    """Extra ISAM2 updates without new factors after every keyframe."""
+    loop_iterations: int = Field(3, ge=0)
+    """Forced-relinearisation ISAM2 updates after a loop closure (the robust weights follow the residuals)."""
 
 
 class GraphConfig(StrictModel):

@@ -66,7 +66,8 @@ class Scenario:
 
     def frames(self, information: np.ndarray | None = None, fail_every: int = 0) -> list[Frame]:
         """Front-end frames; ``fail_every > 0`` marks every n-th frame as an odometry fallback (no information)."""
-        info = np.diag([4e4, 4e4, 4e4, 1e4, 1e4, 1e4]) if information is None else information
+        # like small_gicp on a forest scan: roll and pitch very well constrained, yaw well, translation less
+        info = np.diag([5e7, 5e7, 3e6, 2.5e4, 2.5e4, 1e4]) if information is None else information
         out = []
         for i, (t, T) in enumerate(zip(self.stamps, self.front)):
             failed = fail_every and i % fail_every == fail_every - 1

@@ -1,0 +1,226 @@
+"""Ablations of the factor-graph back end on simulated loop runs: APE, DBH, stem doubling.
+
+For each site the simulator's sensor stream goes once through the front end
+(``slam.pipeline.Pipeline``); the frames it hands its back end, with IMU and
+odometry, are recorded and replayed through ``GraphBackend`` in each variant:
+
+    icp (paper)      the front end's poses as they are
+    +wheel           ICP between factors + wheel odometry
+    +imu             + IMU preintegration
+    +landmarks       + trunk landmarks
+    +loop closure    + loop closure from trees (the default back end)
+    truth poses      the map built from the true poses (the DBH reference)
+
+Each variant's map is rebuilt from its poses (the pipeline's own clouds) and
+DBH is run on it (``slam.trees.trees_on_map``). Figures: APE RMSE (evo, SE(3)
+alignment), DBH RMSE / bias / fail rate (``dbh.evaluate``), and stem doubling:
+for every tree seen at the start and at the end of the loop, the distance
+between the axes fitted on the first-pass map and on the last-pass map.
+
+The trunk detector needs the front end's dense clouds, which ``Frame`` does not
+carry yet; this script attaches the pipeline's own map cloud of each scan to
+its frame (``detection_cloud_base``), as the front end is asked to.
+
+    nice -n 10 .venv/bin/python bench/graph_eval.py --sites mature --speed 1.0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+
+
+@dataclass
+class Recording:
+    events: list  # ("imu"|"odom"|"frame", msg)
+    stamps: np.ndarray
+    front: np.ndarray
+
+
+class RecordingBackend:
+    """Stands in for the pipeline's back end: records what it is given, answers with the front end's poses."""
+
+    def __init__(self, pipeline):
+        self.pipeline = pipeline
+        self.events: list = []
+
+    def add_imu(self, sample):
+        self.events.append(("imu", sample))
+
+    def add_odom(self, sample):
+        self.events.append(("odom", sample))
+
+    def add_frame(self, frame):
+        from slam.frame import FrameResult
+
+        clouds = self.pipeline._clouds
+        dense = clouds[-1][1] if clouds and clouds[-1][0] == frame.stamp else None
+        if dense is not None:
+            dense = dense[np.linalg.norm(dense[:, :2], axis=1) <= 16.0]
+        record = SimpleNamespace(**{k: getattr(frame, k) for k in frame.__dataclass_fields__}, detection_cloud_base=dense)
+        self.events.append(("frame", record))
+        return FrameResult(T_world_base=frame.T_world_base, is_keyframe=False)
+
+    def trajectory(self):
+        frames = [m for k, m in self.events if k == "frame"]
+        return np.array([f.stamp for f in frames]), np.stack([f.T_world_base for f in frames])
+
+    def trees(self):
+        return []
+
+    def stats(self):
+        return {}
+
+
+def record(site: str, speed: float, seed: int, duration: float | None):
+    from sim.run import Simulation, make_config
+    from slam.pipeline import Pipeline
+    from treeslam.config import config_from_dict
+
+    config = make_config(site=site, trajectory="loop", speed_m_s=speed, seed=seed, duration_s=duration)
+    data = config.model_dump(mode="json")
+    data["slam"]["mode"] = "graph"  # keeps the per-scan clouds for rebuilding maps
+    config = config_from_dict(data)
+    sim = Simulation(config)
+    pipeline = Pipeline(config)
+    recorder = RecordingBackend(pipeline)
+    pipeline.backend = recorder
+    started = time.perf_counter()
+    for kind, t, msg in sim.events():
+        if kind == "scan":
+            pipeline.handle_scan(t, msg)
+        elif kind == "imu":
+            pipeline.handle_imu(t, msg)
+        else:
+            pipeline.handle_odom(t, msg)
+    front_seconds = time.perf_counter() - started
+    return config, sim, pipeline, recorder, front_seconds
+
+
+def replay(events, graph_config, extrinsics, detector):
+    from slam.graph import GraphBackend
+
+    backend = GraphBackend(graph_config, extrinsics, trunk_detector=detector)
+    started = time.perf_counter()
+    for kind, msg in events:
+        if kind == "imu":
+            backend.add_imu(msg)
+        elif kind == "odom":
+            backend.add_odom(msg)
+        else:
+            backend.add_frame(msg)
+    return backend, time.perf_counter() - started
+
+
+def axes_of_pass(pipeline, poses_by_stamp, stamps, config):
+    """Trunk axes (K,2) at breast height detected on the map of the given scans only."""
+    from dbh.segment import detect_trunks
+
+    subset = {s: poses_by_stamp[s] for s in stamps if s in poses_by_stamp}
+    points = pipeline.map_points(subset)
+    if len(points) < 1000:
+        return np.zeros((0, 2))
+    found = detect_trunks(np.asarray(points, float), config=config.dbh)
+    return np.array([d.center[:2] for d in found]) if found else np.zeros((0, 2))
+
+
+def stem_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=0.15):
+    """Per tree seen on both passes: distance (m) between its first-pass and last-pass axes."""
+    by_stamp = dict(zip(stamps.tolist(), poses))
+    n = len(stamps)
+    k = max(int(pass_fraction * n), 1)
+    first = axes_of_pass(pipeline, by_stamp, stamps[:k].tolist(), config)
+    last = axes_of_pass(pipeline, by_stamp, stamps[-k:].tolist(), config)
+    if len(first) == 0 or len(last) == 0:
+        return np.zeros(0)
+    out = []
+    for xy in truth_xy:
+        d1 = np.linalg.norm(first - xy, axis=1)
+        d2 = np.linalg.norm(last - xy, axis=1)
+        if d1.min() < 1.0 and d2.min() < 1.0:
+            out.append(np.linalg.norm(first[d1.argmin()] - last[d2.argmin()]))
+    return np.asarray(out)
+
+
+def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config):
+    from dbh.evaluate import evaluate_dbh
+    from slam.evaluation import trajectory_errors
+    from slam.trees import trees_on_map
+
+    truth_poses = sim.base_poses(stamps)
+    ape = trajectory_errors(stamps, poses, stamps, truth_poses)
+    # compare in the truth frame: move the estimate with the APE alignment
+    aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
+    truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
+    truth_dbh = np.array([t.dbh_m for t in sim.forest.trees])
+    points = pipeline.map_points(dict(zip(stamps.tolist(), aligned)))
+    trees, _ = trees_on_map(points, config, landmarks=landmarks)
+    evaluation = evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
+                              [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth_poses[:, :3, 3],
+                              max_distance_m=config.slam.map_max_range)
+    doubling = stem_doubling(pipeline, stamps, aligned, truth_xy, config)
+    row = {"variant": name, "ape_rmse_m": round(ape["ape_rmse"], 4), "ape_max_m": round(ape["ape_max"], 4)}
+    row.update(evaluation.summary())
+    row["doubling_n"] = int(len(doubling))
+    row["doubling_median_cm"] = round(100 * float(np.median(doubling)), 2) if len(doubling) else None
+    row["doubling_p95_cm"] = round(100 * float(np.percentile(doubling, 95)), 2) if len(doubling) else None
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sites", default="young,mixed,mature,maple")
+    parser.add_argument("--speed", type=float, default=1.0, help="m/s")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--duration", type=float, default=None, help="seconds (default: the whole loop)")
+    parser.add_argument("--json", default="", help="write the rows to this JSON file")
+    args = parser.parse_args()
+    from slam.graph.config import GraphConfig
+    from slam.graph.detect import make_dbh_detector
+
+    variants = [
+        ("+wheel", dict(use_imu=False, use_landmarks=False, use_loop_closure=False)),
+        ("+imu", dict(use_landmarks=False, use_loop_closure=False)),
+        ("+landmarks", dict(use_loop_closure=False)),
+        ("+loop closure", dict()),
+    ]
+    rows = []
+    for site in args.sites.split(","):
+        config, sim, pipeline, recorder, front_seconds = record(site, args.speed, args.seed, args.duration)
+        stamps, front = recorder.trajectory()
+        duration = stamps[-1] - stamps[0]
+        print(f"# {site}: {len(stamps)} scans, {duration:.0f} s, front end {front_seconds:.0f} s ({duration / front_seconds:.2f}x real time)", flush=True)
+        results = [("icp (paper)", stamps, front, [], {})]
+        detector = make_dbh_detector(config)
+        for name, overrides in variants:
+            graph_config = GraphConfig(**{**config.slam.graph.model_dump(), **overrides})
+            backend, seconds = replay(recorder.events, graph_config, pipeline.extrinsics, detector)
+            s, p = backend.trajectory()
+            stats = backend.stats()
+            info = {"backend_s": round(seconds, 1), "keyframes": stats.get("keyframes", 0),
+                    "landmarks": stats.get("landmarks_confirmed", 0), "loop_closures": stats.get("loop_closures", 0),
+                    "isam2_ms_median": round(stats.get("isam2_update_ms_median", float("nan")), 2)}
+            results.append((name, s, p, backend.trees(), info))
+        results.append(("truth poses", stamps, sim.base_poses(stamps), [], {}))
+        for name, s, p, landmarks, info in results:
+            row = {"site": site, **evaluate_variant(name, s, p, landmarks, sim, pipeline, config), **info}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    print()
+    header = ["site", "variant", "ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm", "loop_closures", "landmarks"]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for row in rows:
+        print("| " + " | ".join(str(row.get(h, "")) for h in header) + " |")
+
+
+if __name__ == "__main__":
+    main()
