@@ -69,6 +69,8 @@ def _open_reader(path: Path):
 
     if not path.exists():
         raise InputError(f"bag not found: {path}")
+    if path.is_file() and path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
+        path = path.parent  # a rosbag2 storage file: open its bag folder
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()

@@ -298,11 +298,14 @@ class Pipeline:
         return out
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
-        """The output map (M,3) float32: incremental in icp mode, rebuilt from the final poses in graph mode."""
+        """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
+        (``poses_by_stamp``, else its current trajectory)."""
         if not self._keep_clouds:
             return self.map.points()
         rebuilt = VoxelMap(self.config.slam.map_voxel)
-        poses_by_stamp = poses_by_stamp or {}
+        if poses_by_stamp is None:  # the back end's current poses
+            stamps, poses = self.backend.trajectory()
+            poses_by_stamp = {float(s): p for s, p in zip(stamps, poses)}
         for i, (stamp, cloud) in enumerate(self._clouds):
             T = poses_by_stamp.get(stamp)
             if T is not None:

@@ -81,7 +81,7 @@ def test_a_lost_front_end_restarts_its_local_map_and_recovers(mature_drive):
 
     _, events = mature_drive
     scan_idx = [i for i, e in enumerate(events) if e[0] == "scan"]
-    start, stop = scan_idx[5], scan_idx[40]
+    stop = scan_idx[40]
     rng = np.random.default_rng(1)
     garbage = set(scan_idx[10:20])
     fed = []

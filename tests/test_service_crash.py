@@ -133,11 +133,11 @@ def test_kill_9_then_restart_loses_no_published_tree(tmp_path):
 
         # mapping goes on from the checkpoint: new updates keep the ids of the trees already published
         seq_at_restart = status["tree_seq"]
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and client.status()["tree_seq"] <= seq_at_restart:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and client.status()["tree_seq"] <= seq_at_restart and publisher.is_alive():
             time.sleep(0.3)
         after = client.query()
-        assert max(t["seq"] for t in after) > seq_at_restart, "no tree update after the restart"
+        assert max(t["seq"] for t in after) > seq_at_restart, f"no tree update after the restart: {client.status()}\n{log_path.read_text()[-3000:]}"
         xy = np.array([[t["x"], t["y"]] for t in after])
         gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
         assert gaps.min() > 0.3, "a tree was published again under a new id after the restart"

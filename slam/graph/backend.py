@@ -336,7 +336,11 @@ class GraphBackend:
         """The last few frames' clouds in the current keyframe's base frame (front-end relative poses)."""
         T_inv = invert_se3(T_front)
         parts = [transform_points(T_inv @ T, cloud) for T, cloud in self._recent if len(cloud)]
-        return np.concatenate(parts) if parts else np.zeros((0, 3))
+        if not parts:
+            return np.zeros((0, 3))
+        cloud = np.concatenate(parts)
+        reach = self.config.landmark.max_range_m + 1.0  # what lies beyond cannot become a landmark
+        return cloud[np.einsum("ij,ij->i", cloud[:, :2], cloud[:, :2]) <= reach * reach]
 
     def _detect(self, T_front: np.ndarray, stamp: float) -> list[TrunkDetection]:
         if self.detector is None:
