@@ -32,11 +32,11 @@ slam:
       initial_bias_gyro_sigma: 0.01
       initial_velocity_sigma: 0.5
     wheel:
-      forward_sigma_per_m: 0.08
-      lateral_sigma_per_m: 0.1
-      vertical_sigma_per_m: 0.2
+      forward_sigma_per_m: 0.2
+      lateral_sigma_per_m: 0.3
+      vertical_sigma_per_m: 0.3
       yaw_sigma_per_rad: 0.05
-      yaw_sigma_per_m: 0.02
+      yaw_sigma_per_m: 0.05
       yaw_sigma_per_s: 0.005
       roll_pitch_sigma_per_m: 0.1
       floor_sigma_m: 0.005

@@ -222,6 +222,7 @@ class ServiceCore:
             found = found[0]
         found = [replace(t, updated_at=self._last_stamp) for t in found]
         changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
+        log.info("live trees: %d on the map (%d points), %d changed", len(found), len(points), len(changed))
         return self.publish_trees(changed)
 
     def publish_final_trees(self, trees: list[TreeRecord]) -> list[TreeRecord]:
@@ -241,7 +242,9 @@ class ServiceCore:
     def _maybe_checkpoint(self, force: bool = False) -> None:
         if self.state is None:
             return
-        due = time.monotonic() - self._last_checkpoint >= self.service.state.checkpoint_interval_s
+        # at least 10x the last checkpoint's duration apart: checkpoints never take over 10% of the worker
+        wait = max(self.service.state.checkpoint_interval_s, 10.0 * (self.state.last_checkpoint_s or 0.0))
+        due = time.monotonic() - self._last_checkpoint >= wait
         if not (force or (due and self._scans_since_checkpoint)):
             return
         self._last_checkpoint = time.monotonic()

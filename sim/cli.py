@@ -9,13 +9,13 @@ import typer
 
 
 def simulate(
-    site: Optional[str] = typer.Option(None, "--site", help="Forest preset: young, mixed, mature, maple, maple-leafoff [default: mature]."),
-    trajectory: Optional[str] = typer.Option(None, "--trajectory", help="loop (around the site) or exhaustive (loop plus crossings) [default: loop]."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the site and the sensor noise [default: config's, 1]."),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to simulate [default: one full lap]."),
-    speed: Optional[float] = typer.Option(None, "--speed", help="Cruise speed, m/s [default: config's, 0.5]."),
+    site: Optional[str] = typer.Option(None, "--site", help="Forest preset: young, mixed, mature, maple, maple-leafoff (default: mature)."),
+    trajectory: Optional[str] = typer.Option(None, "--trajectory", help="loop (around the site) or exhaustive (loop plus crossings) (default: loop)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the site and the sensor noise (default: the config's, 1)."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds to simulate (default: one full lap)."),
+    speed: Optional[float] = typer.Option(None, "--speed", help="Cruise speed, m/s (default: the config's, 0.5)."),
     fmt: str = typer.Option("ros1", "--format", help="Bag format: ros1 (DIR/sim.bag), ros2 or mcap (DIR/sim/)."),
-    config: Optional[Path] = typer.Option(None, "--config", help="YAML config (see configs/default.yaml)."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML config (every simulator key: configs/sim.yaml)."),
     force: bool = typer.Option(False, "--force", help="Overwrite a previous run in --out."),
     out: Path = typer.Option(..., "--out", help="Output folder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar on stderr."),

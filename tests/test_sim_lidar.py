@@ -134,3 +134,28 @@ def test_full_mature_loop_truth_map_gives_back_the_tape_dbh():
     errors = np.asarray(errors)
     assert len(errors) > 40
     assert abs(np.median(errors)) < 0.01 and np.sqrt(np.mean(errors**2)) < 0.02
+
+
+def test_lidar_extrinsic_is_applied_to_the_rays():
+    """A lidar mounted turned by 180 degrees sees the same world; its points come out turned in its own frame."""
+    from scipy.spatial import cKDTree
+
+    from sim.run import Simulation, make_config
+
+    quiet = {"range_sigma_m": 0.0, "dropout_probability": 0.0}
+    straight = Simulation(make_config(site="mature", duration_s=10.0, seed=4, lidar=quiet))  # 2 s ramp: ~0.1 mm in scan 0
+    turned_cfg = straight.config.model_copy(deep=True)
+    turned_cfg.sensors.lidar.rpy_deg = (0.0, 0.0, 180.0)
+    turned = Simulation(turned_cfg, forest=straight.forest)
+    clouds, local = [], []
+    for sim in (straight, turned):
+        scan, _ = sim.scan(0)  # the vehicle is nearly still at the start: the same world from both mounts
+        T = sim.base_poses([scan.stamp])[0] @ sim.config.sensors.lidar.matrix()
+        clouds.append(scan.points.astype(float) @ T[:3, :3].T + T[:3, 3])
+        local.append(scan.points.astype(float))
+    dist, _ = cKDTree(clouds[0]).query(clouds[1])
+    assert np.percentile(dist, 99) < 0.005
+    assert abs(len(clouds[0]) - len(clouds[1])) < 0.01 * len(clouds[0])
+    # in the lidar frame the clouds really are turned: what one sees ahead (+x), the other sees behind
+    assert np.mean(local[0][:, 0]) == pytest.approx(-np.mean(local[1][:, 0]), abs=0.05)
+    assert abs(np.mean(local[0][:, 0])) > 0.1  # the scene is not symmetric fore and aft

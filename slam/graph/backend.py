@@ -144,8 +144,9 @@ class GraphBackend:
             self.counters["frames_rejected"] += 1
             pose = self._frame_pose(len(self._frame_stamps) - 1) if self._frame_stamps else np.eye(4)
             return FrameResult(T_world_base=pose, is_keyframe=False)
+        # trunks need the dense cloud; the registration cloud (cloud_base, ~0.4 m voxels) cannot show them
         cloud = getattr(frame, "detection_cloud_base", None)
-        self._recent.append((T_front, np.asarray(frame.cloud_base if cloud is None else cloud, float)))
+        self._recent.append((T_front, np.zeros((0, 3)) if cloud is None else np.asarray(cloud, float)))
         trees_changed: list[TreeRecord] = []
         is_keyframe = self._is_keyframe(stamp, T_front)
         if is_keyframe:
@@ -348,7 +349,7 @@ class GraphBackend:
             return []
         cloud = self._local_cloud(T_front)
         if len(cloud) == 0:
-            self._skip("landmarks", "empty_cloud")
+            self._skip("landmarks", "no_detection_cloud_in_frames")
             return []
         detections = self.detector(cloud, stamp)
         max_range = self.config.landmark.max_range_m

@@ -52,15 +52,16 @@ class ImuNoiseConfig(StrictModel):
 class WheelNoiseConfig(StrictModel):
     """Skid-steer wheel odometry: tight forward and in yaw, loose sideways and vertically; slip grows with slope."""
 
-    forward_sigma_per_m: float = Field(0.08, gt=0)
-    """Forward translation sigma per metre travelled (fraction, m/m): tracks slip 2-5 %, and the slip is a bias, not white noise."""
-    lateral_sigma_per_m: float = Field(0.10, gt=0)
+    forward_sigma_per_m: float = Field(0.2, gt=0)
+    """Forward translation sigma per metre travelled (fraction, m/m). Tracks slip 2-5 % *consistently*: the graph
+    treats the slip as white noise, so the sigma must cover the bias (0.08 made the simulated loops worse than ICP alone)."""
+    lateral_sigma_per_m: float = Field(0.3, gt=0)
     """Lateral translation sigma per metre travelled (m/m): skid steer slides sideways."""
-    vertical_sigma_per_m: float = Field(0.20, gt=0)
+    vertical_sigma_per_m: float = Field(0.3, gt=0)
     """Vertical translation sigma per metre travelled (m/m): wheels know nothing of terrain height."""
     yaw_sigma_per_rad: float = Field(0.05, gt=0)
     """Yaw sigma per radian turned (rad/rad)."""
-    yaw_sigma_per_m: float = Field(0.02, gt=0)
+    yaw_sigma_per_m: float = Field(0.05, gt=0)
     """Yaw sigma per metre travelled (rad/m)."""
     yaw_sigma_per_s: float = Field(0.005, ge=0)
     """Yaw sigma per second (rad/s): skid-steer yaw rate drifts even when standing."""
