@@ -27,12 +27,12 @@ def _simulation(site, trajectory, speed, duration):
     return Simulation(make_config(None, site=site, trajectory=trajectory, duration_s=duration, speed_m_s=speed))
 
 
-def run_ours(simulation, deskew: bool = True):
+def run_ours(simulation, deskew: bool = True, anchor=None):
     from slam.mapper import run_events
     from slam.pipeline import Pipeline
     from treeslam.config import load_config
 
-    pipeline = Pipeline(load_config(overrides={"slam": {"deskew": deskew}}))
+    pipeline = Pipeline(load_config(overrides={"slam": {"deskew": deskew}}), anchor=anchor)
     timing = run_events(pipeline, simulation.events())
     result = pipeline.finish(estimate_trees=False)
     return result, timing
@@ -104,30 +104,34 @@ def truth_map_points(site, trajectory, speed, duration):
     return vm.points(), truth.poses[:, :3, 3]
 
 
-def evaluate_run(site, trajectory, speed, duration, with_dbh=True):
+def evaluate_run(site, trajectory, speed, duration, with_dbh=True, with_peer=True):
+    """One simulated run. Our map is anchored at the first truth pose (``Pipeline(anchor=...)``, what
+    ``treeslam map --anchor`` does), so trees and trunk spread are scored in the world frame without fitting
+    (an SE(3) fit of a short, nearly straight path leaves the roll about it unconstrained)."""
     from slam.evaluation import trajectory_errors
-    from treeslam.geometry import transform_points
 
     simulation = _simulation(site, trajectory, speed, duration)
     truth_stamps, truth_poses = simulation.truth_trajectory()
     row = {"site": site, "trajectory": trajectory, "speed": speed, "scans": 0}
     variants = [True, False] if speed >= 1.0 else [True]
     for deskew in variants:
-        result, timing = run_ours(simulation, deskew)
+        result, timing = run_ours(simulation, deskew, anchor=(truth_stamps, truth_poses))
         err = trajectory_errors(result.stamps, result.poses, truth_stamps, truth_poses)
         tag = "ours" if deskew else "ours_nodeskew"
         row["scans"] = len(result.stamps)
         row[f"{tag}_ape"], row[f"{tag}_rpe"] = err["ape_rmse"], err["rpe_rmse"]
         row[f"{tag}_ms"] = 1e3 * timing["scan_time_median_s"]
         row[f"{tag}_fallbacks"] = result.stats["fallbacks"]
-        world = transform_points(err["alignment"], result.map_points.astype(np.float64)).astype(np.float32)
-        row[f"{tag}_spread_cm"] = trunk_spread(world, simulation)
+        row[f"{tag}_spread_cm"] = trunk_spread(result.map_points, simulation)
         if with_dbh:
-            row[f"{tag}_dbh"] = dbh_scores(world, simulation, transform_points(err["alignment"], result.poses[:, :3, 3]))
-        del result, world
-    stamps, poses, times = run_kiss_icp(simulation)
-    err = trajectory_errors(stamps, poses, truth_stamps, truth_poses)
-    row["kiss_ape"], row["kiss_rpe"], row["kiss_ms"] = err["ape_rmse"], err["rpe_rmse"], 1e3 * float(np.median(times))
+            row[f"{tag}_dbh"] = dbh_scores(result.map_points, simulation, result.poses[:, :3, 3])
+        del result
+    if with_peer:
+        stamps, poses, times = run_kiss_icp(simulation)
+        err = trajectory_errors(stamps, poses, truth_stamps, truth_poses)
+        row["kiss_ape"], row["kiss_rpe"], row["kiss_ms"] = err["ape_rmse"], err["rpe_rmse"], 1e3 * float(np.median(times))
+    else:
+        row["kiss_ape"] = row["kiss_rpe"] = row["kiss_ms"] = float("nan")
     if with_dbh:
         points, traj = truth_map_points(site, trajectory, speed, duration)
         row["truth_spread_cm"] = trunk_spread(points, simulation)
@@ -146,6 +150,7 @@ def main() -> None:
     parser.add_argument("--speeds", nargs="+", type=float, default=[0.5, 1.0])
     parser.add_argument("--duration", type=float, default=30.0, help="seconds of each run (short runs: say so)")
     parser.add_argument("--no-dbh", action="store_true")
+    parser.add_argument("--no-peer", action="store_true", help="leave KISS-ICP out (its columns show nan)")
     parser.add_argument("--jsonl", help="also append each run's figures to this JSON-lines file as it finishes")
     args = parser.parse_args()
     rows = []
@@ -155,7 +160,7 @@ def main() -> None:
     for site in args.sites:
         for trajectory in args.trajectories:
             for speed in args.speeds:
-                row = evaluate_run(site, trajectory, speed, args.duration, with_dbh=not args.no_dbh)
+                row = evaluate_run(site, trajectory, speed, args.duration, with_dbh=not args.no_dbh, with_peer=not args.no_peer)
                 rows.append(row)
                 if args.jsonl:
                     with open(args.jsonl, "a") as f:

@@ -25,7 +25,7 @@ from sim.lidar import Hdl32, ScanHits
 from sim.odometry import OdomSeries, simulate_odometry
 from sim.trajectory import Path2D, Trajectory, path_polyline
 from slam.types import Scan
-from treeslam.config import TreeslamConfig, _merge, config_from_dict, load_config
+from treeslam.config import TreeslamConfig, config_from_dict, load_config, merge_overrides
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ def make_config(config_path: str | Path | None = None, **sim_overrides: Any) -> 
     if not overrides:
         return base
     data = base.model_dump(mode="json")
-    data["sim"] = _merge(data["sim"], overrides)
+    data["sim"] = merge_overrides(data["sim"], overrides)
     return config_from_dict(data, "options" if config_path is None else f"{config_path} with options")
 
 

@@ -96,3 +96,12 @@ def test_cli_turns_our_errors_into_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2
     assert err.startswith("treeslam: error: config file not found") and err.count("\n") == 1
+
+
+def test_align_rigid_recovers_a_known_transform(rng):
+    from treeslam.geometry import align_rigid
+
+    T = se3_from_xyz_rpy([3.0, -2.0, 0.5], [0.05, -0.02, 1.3])
+    source = rng.normal(size=(200, 3)) * 10
+    target = transform_points(T, source) + rng.normal(scale=1e-3, size=(200, 3))
+    np.testing.assert_allclose(align_rigid(source, target), T, atol=1e-3)

@@ -164,3 +164,15 @@ def test_non_keyframe_poses_follow_their_keyframe(short_loop):
     index = np.searchsorted(stamps, kf_stamps)
     np.testing.assert_allclose(poses[index], kf_poses, atol=1e-9)
     assert len(kf_stamps) < len(stamps)
+
+
+def test_frames_without_a_dense_cloud_skip_landmarks_and_say_why(short_loop):
+    from slam.frame import Frame
+
+    plain = [Frame(f.stamp, f.T_world_base, f.information, f.cloud_base, f.T_prev_curr, f.status, f.reason)
+             for f in short_loop.frames()]
+    backend, error = _run(short_loop, frames=plain)
+    keyframes = backend.stats()["keyframes"]
+    assert backend.skipped_factors()["landmarks:no_detection_cloud_in_frames"] == keyframes
+    assert backend.trees() == []
+    assert error.max() <= position_errors(short_loop.front, short_loop.truth).max() + 0.02

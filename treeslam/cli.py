@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     try:
         app(args=argv, prog_name="treeslam")
+    except SystemExit as exc:  # typer ends every command, successful or not, with SystemExit
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except TreeslamError as exc:
         typer.echo(f"treeslam: error: {exc}", err=True)
         return exc.exit_code

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from treeslam.config import TreeslamConfig
+from treeslam.geometry import align_rigid, interpolate_poses, transform_points
 from treeslam.progress import ProgressCallback
 
 
@@ -35,6 +36,8 @@ class DemoTreeRow:
     dbh_m: float
     dbh_sigma_m: float
     true_dbh_m: float
+    nearest_pass_m: float
+    scored: bool
     status: str
 
     @property
@@ -64,7 +67,7 @@ def run_demo(
     on_map_progress: ProgressCallback | None = None,
 ) -> DemoResult:
     """Simulate ``config.sim`` into ``out/sim``, replay it into ``out/map``, and compare with the truth."""
-    from dbh.evaluate import evaluate_dbh
+    from dbh.evaluate import evaluate_dbh, match_trees, min_observation_distance
     from dbh.io import read_trees_csv, read_truth_csv
     from service.replay import replay_bag
     from sim.run import write_run
@@ -79,21 +82,30 @@ def run_demo(
     estimates = read_trees_csv(map_dir / "trees.csv")
     truth = read_truth_csv(summary.out / "truth" / "trees.csv")
     truth_stamps, truth_poses = read_tum(summary.out / "truth" / "trajectory.tum")
+    stamps, poses = read_tum(map_dir / "trajectory.tum")
+    T_truth_map, trajectory = _align_to_truth(stamps, poses, truth_stamps, truth_poses)
+    tree_xy = transform_points(T_truth_map, np.column_stack([estimates["x"], estimates["y"], np.zeros(len(estimates))]))[:, :2]
+    truth_xy = np.column_stack([truth["x_bh"], truth["y_bh"]]) if "x_bh" in truth else np.column_stack([truth["x"], truth["y"]])
     sigma = estimates["dbh_sigma_m"] if "dbh_sigma_m" in estimates else None
     evaluation = evaluate_dbh(
-        np.column_stack([estimates["x"], estimates["y"]]),
+        tree_xy,
         estimates["dbh_m"],
         estimates["status"],
-        np.column_stack([truth["x"], truth["y"]]),
+        truth_xy,
         truth["dbh_m"],
         estimate_sigma=sigma,
         trajectory_xyz=truth_poses[:, :3, 3],
         max_distance_m=SCORED_MAX_DISTANCE_M,
         min_dbh_m=SCORED_MIN_DBH_M,
     )
+    # the table shows the truth for every matched tree, scored or not
+    truth_index, estimate_index = match_trees(tree_xy, truth_xy)
     true_dbh = np.full(len(estimates), np.nan)
-    pairs = evaluation.pairs
-    true_dbh[pairs["estimate_index"]] = truth["dbh_m"][pairs["truth_index"]]
+    true_dbh[estimate_index] = truth["dbh_m"][truth_index]
+    nearest_pass = np.full(len(estimates), np.nan)
+    nearest_pass[estimate_index] = min_observation_distance(truth_xy[truth_index], truth_poses[:, :3, 3])
+    scored = np.zeros(len(estimates), bool)
+    scored[evaluation.pairs["estimate_index"]] = True
     rows = [
         DemoTreeRow(
             tree_id=int(estimates["tree_id"][i]),
@@ -102,6 +114,8 @@ def run_demo(
             dbh_m=float(estimates["dbh_m"][i]),
             dbh_sigma_m=float(sigma[i]) if sigma is not None else float("nan"),
             true_dbh_m=float(true_dbh[i]),
+            nearest_pass_m=float(nearest_pass[i]),
+            scored=bool(scored[i]),
             status=str(estimates["status"][i]),
         )
         for i in range(len(estimates))
@@ -112,28 +126,26 @@ def run_demo(
         map_dir=map_dir,
         rows=rows,
         dbh_summary=evaluation.summary(),
-        trajectory=_trajectory_error(map_dir / "trajectory.tum", truth_stamps, truth_poses),
+        trajectory=trajectory,
         stats=dict(replay.map_result.stats),
         n_true_trees=len(truth),
     )
 
 
-def _trajectory_error(path: Path, truth_stamps: np.ndarray, truth_poses: np.ndarray) -> dict:
-    """Translation APE (m) of the mapped trajectory against the truth, without alignment.
+def _align_to_truth(stamps, poses, truth_stamps, truth_poses) -> tuple[np.ndarray, dict]:
+    """The map-to-truth transform and the translation APE (m) after it.
 
-    The map frame is the odometry frame, which starts on the true pose, so an
-    unaligned error is what a user of the map positions actually sees.
+    The map frame is the odometry frame, which starts at the origin wherever the
+    vehicle is, so positions are compared after the rigid alignment of the two
+    trajectories (the APE convention of evo).
     """
-    from treeslam.geometry import interpolate_poses
-    from treeslam.tum import read_tum
-
-    stamps, poses = read_tum(path)
     inside = (stamps >= truth_stamps[0]) & (stamps <= truth_stamps[-1])
-    if not inside.any():
-        return {"ape_rmse_m": float("nan"), "ape_max_m": float("nan"), "n_poses": 0}
-    truth_at = interpolate_poses(truth_stamps, truth_poses, stamps[inside])
-    error = np.linalg.norm(poses[inside, :3, 3] - truth_at[:, :3, 3], axis=1)
-    return {"ape_rmse_m": float(np.sqrt(np.mean(error**2))), "ape_max_m": float(error.max()), "n_poses": int(inside.sum())}
+    if inside.sum() < 3:
+        return np.eye(4), {"ape_rmse_m": float("nan"), "ape_max_m": float("nan"), "n_poses": int(inside.sum())}
+    truth_xyz = interpolate_poses(truth_stamps, truth_poses, stamps[inside])[:, :3, 3]
+    T_truth_map = align_rigid(poses[inside, :3, 3], truth_xyz)
+    error = np.linalg.norm(transform_points(T_truth_map, poses[inside, :3, 3]) - truth_xyz, axis=1)
+    return T_truth_map, {"ape_rmse_m": float(np.sqrt(np.mean(error**2))), "ape_max_m": float(error.max()), "n_poses": int(inside.sum())}
 
 
 def format_tree_table(result: DemoResult) -> list[str]:
@@ -144,12 +156,14 @@ def format_tree_table(result: DemoResult) -> list[str]:
             return "-".rjust(width)
         return f"{100 * value:+{width}.1f}" if signed else f"{100 * value:{width}.1f}"
 
-    lines = [f"{'tree':>5} {'x m':>7} {'y m':>7} {'DBH cm':>7} {'±1σ cm':>7} {'true cm':>7} {'error cm':>8}  status"]
+    lines = [f"{'tree':>5} {'x m':>7} {'y m':>7} {'DBH cm':>7} {'±1σ cm':>7} {'true cm':>7} {'error cm':>8} {'pass m':>6}  status"]
     for row in sorted(result.rows, key=lambda r: r.tree_id):
+        nearest = f"{row.nearest_pass_m:6.1f}" if np.isfinite(row.nearest_pass_m) else "-".rjust(6)
         lines.append(
             f"{row.tree_id:>5d} {row.x:7.2f} {row.y:7.2f} {cm(row.dbh_m, 7)} {cm(row.dbh_sigma_m, 7)} "
-            f"{cm(row.true_dbh_m, 7)} {cm(row.error_m, 8, signed=True)}  {row.status}"
+            f"{cm(row.true_dbh_m, 7)} {cm(row.error_m, 8, signed=True)} {nearest}  {row.status}{'' if row.scored else ' (not scored)'}"
         )
+    lines.append("x, y: map frame (the odometry frame at the start); pass: closest distance of the vehicle to the tree.")
     return lines
 
 
@@ -163,6 +177,6 @@ def format_summary(result: DemoResult) -> list[str]:
         f" (precision {s['precision']:.2f}, recall {s['recall']:.2f})",
         f"DBH        RMSE {s['rmse_cm']:.2f} cm, bias {s['bias_cm']:+.2f} cm, fail rate {s['fail_rate_percent']:.1f} %"
         f" (the paper: RMSE 3.45 cm, bias -0.41 cm, fail rate 6.46 %)",
-        f"trajectory APE RMSE {100 * t['ape_rmse_m']:.1f} cm, max {100 * t['ape_max_m']:.1f} cm over {t['n_poses']} scans",
+        f"trajectory APE RMSE (aligned) {100 * t['ape_rmse_m']:.1f} cm, max {100 * t['ape_max_m']:.1f} cm over {t['n_poses']} scans",
         f"files      bag and truth in {result.sim_dir}, map.ply / trees.csv / trajectory.tum in {result.map_dir}",
     ]

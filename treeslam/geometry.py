@@ -72,3 +72,20 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) 
     out[:, :3, 3] = trans
     out[:, 3, 3] = 1.0
     return out
+
+
+def align_rigid(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rigid transform (4,4) that best maps points ``source`` (N,3) onto ``target`` (N,3).
+
+    Least squares without scale (Umeyama 1991). Used to put a map, whose frame
+    is the odometry frame at the start, into a ground-truth frame.
+    """
+    source = np.asarray(source, float)
+    target = np.asarray(target, float)
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    cov = (target - mu_t).T @ (source - mu_s) / len(source)
+    u, _, vt = np.linalg.svd(cov)
+    sign = np.eye(3)
+    sign[2, 2] = np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0
+    rotation = u @ sign @ vt
+    return se3(rotation, mu_t - rotation @ mu_s)
