@@ -1,4 +1,4 @@
-# The factor-graph back end (section `slam.graph`), every key at its default; `slam.mode: graph` is the default.
+# The factor-graph back end (section `slam.graph`), every key at its default, with `slam.mode: graph`.
 # Units: metres, seconds, radians; degrees where the name says _deg. Each key is documented in slam/graph/config.py.
 #   treeslam map BAG --out DIR --config configs/slam-graph.yaml
 # Ablations: set use_wheel / use_imu / use_landmarks / use_loop_closure to false.

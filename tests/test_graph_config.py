@@ -16,9 +16,10 @@ from treeslam.geometry import se3_from_xyz_rpy
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_graph_is_the_default_mode_and_the_yaml_spells_out_the_defaults():
-    assert config_from_dict({}).slam.mode == "graph"
-    assert load_config(ROOT / "configs" / "slam-graph.yaml").slam.graph == GraphConfig()
+def test_the_graph_yaml_spells_out_the_defaults_and_selects_graph_mode():
+    config = load_config(ROOT / "configs" / "slam-graph.yaml")
+    assert config.slam.mode == "graph"
+    assert config.slam.graph == GraphConfig()
 
 
 @pytest.mark.parametrize("key, value", [("keyframe", {"distance_m": 0}), ("imu", {"gravity": 3.0}),

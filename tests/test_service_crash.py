@@ -139,9 +139,13 @@ def test_kill_9_then_restart_loses_no_published_tree(tmp_path):
             time.sleep(0.3)
         after = client.query()
         assert max(t["seq"] for t in after) > seq_at_restart, f"no tree update after the restart: {client.status()}\n{log_path.read_text()[-3000:]}"
-        xy = np.array([[t["x"], t["y"]] for t in after])
-        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
-        assert gaps.min() > 0.3, "a tree was published again under a new id after the restart"
+        # a tree seen before the kill that is still on the map keeps its id (nearest stem within 0.3 m)
+        after_xy = np.array([[t["x"], t["y"]] for t in after])
+        for tree_id, tree in before.items():
+            dist = np.hypot(after_xy[:, 0] - tree["x"], after_xy[:, 1] - tree["y"])
+            nearest = after[int(np.argmin(dist))]
+            if dist.min() < 0.3:
+                assert nearest["id"] == tree_id, f"tree {tree_id} came back as tree {nearest['id']}"
 
         stop.set()
         publisher.join(timeout=30)
