@@ -131,10 +131,13 @@ def main() -> int:
     parser.add_argument("--qps", type=float, default=20.0, help="queries per second per client")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of simulated drive (and of queries)")
     parser.add_argument("--site", default="young")
+    parser.add_argument("--mode", choices=["graph", "icp"], default=None, help="slam.mode of the service (default: the config's)")
     parser.add_argument("--peer-seconds", type=float, default=3.0, help="seconds of the bare-queryable peer run")
     args = parser.parse_args()
     if not (0 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
         parser.error("bounded benchmark: 0-200 clients, <= 100 q/s each, <= 120 s")
+
+    import zenoh
 
     from service.session import free_tcp_port, loopback_session, open_session
     from service.state import ServiceState
@@ -162,6 +165,7 @@ def main() -> int:
             "service:\n"
             f"  session: {{mode: peer, listen: ['tcp/127.0.0.1:{port}'], multicast_scouting: false}}\n"
             f"  state: {{dir: '{tmp / 'state'}'}}\n"
+            + (f"slam: {{mode: {args.mode}}}\n" if args.mode else "")
         )
         service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO, stderr=subprocess.PIPE)
         try:
@@ -174,7 +178,7 @@ def main() -> int:
                     delay = wall0 + (t - t0) - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                    feeder_session.put(key, payload)
+                    feeder_session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
@@ -208,7 +212,8 @@ def main() -> int:
         peer.close()
 
     sent = int(args.clients * int(args.duration * args.qps))
-    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz")
+    mode = args.mode or config.slam.mode
+    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz; slam.mode {mode}")
     service_fig = _figures("treeslam service", lat, sent, errors, timeouts)
     peer_fig = _figures("bare zenoh queryable", peer_lat, int(args.clients * int(args.peer_seconds * args.qps)), peer_err, peer_to)
     if service_fig["median_ms"] and peer_fig["median_ms"] and peer_fig["p99_ms"]:

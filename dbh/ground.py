@@ -4,8 +4,7 @@ Per cell, a low percentile of the points' z (understory, trunks and branches
 are above the ground, so they do not pull it up); cells that stand out from
 the median of their 5x5 neighbourhood are rejected (a cell with no ground
 return, only a shrub or a trunk, or a low noise point); holes are filled by
-linear interpolation between the remaining cell centres (nearest cell outside
-their hull). A planar slope passes the median test unchanged, so steep terrain
+inverse-distance weighting of the nearest remaining cells. A planar slope passes the median test unchanged, so steep terrain
 keeps its cells. Units: metres.
 """
 
@@ -84,7 +83,11 @@ class GroundModel:
 
 
 def _neighbourhood_median(grid: np.ndarray, radius: int) -> np.ndarray:
-    """NaN-aware median over the (2r+1)^2 neighbourhood of each cell (centre excluded)."""
+    """NaN-aware median over the (2r+1)^2 neighbourhood of each cell (centre excluded).
+
+    NaN where fewer than 5/6 of the neighbours are valid: a one-sided neighbourhood (the map's edge, a
+    hole's rim) on a slope has a biased median, so those cells are not tested.
+    """
     ny, nx = grid.shape
     padded = np.pad(grid, radius, constant_values=np.nan)
     shifts = [
@@ -99,7 +102,9 @@ def _neighbourhood_median(grid: np.ndarray, radius: int) -> np.ndarray:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(stack, axis=0)
+            median = np.nanmedian(stack, axis=0)
+    complete = np.isfinite(stack).sum(axis=0) >= (5 * len(shifts)) // 6
+    return np.where(complete, median, np.nan)
 
 
 GROUND_LAYER_M = 0.10
@@ -175,23 +180,19 @@ def _reject_and_fill(grid: np.ndarray, config: GroundConfig) -> np.ndarray:
     return grid if valid.all() else _fill_holes(grid, valid)
 
 
-def _fill_holes(grid: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Linear interpolation of NaN cells from valid cell centres; nearest valid cell outside their hull."""
-    from scipy.interpolate import griddata
-    from scipy.ndimage import distance_transform_edt
+def _fill_holes(grid: np.ndarray, valid: np.ndarray, k: int = 8) -> np.ndarray:
+    """Fill NaN cells with the inverse-distance weighted mean of the ``k`` nearest valid cells."""
+    from scipy.spatial import cKDTree
 
     jj, ii = np.nonzero(valid)
     hole_j, hole_i = np.nonzero(~valid)
+    k = min(k, len(jj))
+    distance, index = cKDTree(np.column_stack([ii, jj])).query(np.column_stack([hole_i, hole_j]), k=k)
+    distance = np.asarray(distance, float).reshape(len(hole_j), k)
+    index = np.asarray(index).reshape(len(hole_j), k)
+    weight = 1.0 / np.maximum(distance, 1e-6) ** 2
     filled = grid.copy()
-    if len(jj) >= 3 and np.ptp(jj) > 0 and np.ptp(ii) > 0:
-        try:
-            filled[hole_j, hole_i] = griddata(np.column_stack([ii, jj]), grid[jj, ii], np.column_stack([hole_i, hole_j]), method="linear")
-        except Exception:  # degenerate (collinear) cells: nearest fill below
-            pass
-    still = ~np.isfinite(filled)
-    if still.any():
-        _, (nj, ni) = distance_transform_edt(still, return_indices=True)
-        filled[still] = filled[nj[still], ni[still]]
+    filled[hole_j, hole_i] = (weight * grid[jj[index], ii[index]]).sum(axis=1) / weight.sum(axis=1)
     return filled
 
 

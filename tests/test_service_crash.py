@@ -46,6 +46,7 @@ def _wait_for_status(client: TreeClient, timeout: float) -> dict:
 
 def _publish(stop: threading.Event, port: int, topics, rate: float) -> None:
     """Simulated sensors as ROS 2 CDR on zenoh-bridge-ros2dds keys, paced at ``rate`` x real time."""
+    import zenoh
     from sim.api import simulate_events
     from sim.rosmsg import imu_to_ros, odom_to_ros, scan_to_ros, typestore
 
@@ -67,7 +68,7 @@ def _publish(stop: threading.Event, port: int, topics, rate: float) -> None:
             if delay > 0:
                 time.sleep(delay)
             key, to_ros, msgtype = encode[kind]
-            session.put(key, bytes(ts.serialize_cdr(to_ros(msg, ts), msgtype)))
+            session.put(key, bytes(ts.serialize_cdr(to_ros(msg, ts), msgtype)), congestion_control=zenoh.CongestionControl.BLOCK)
     finally:
         session.close()
 

@@ -79,6 +79,13 @@ def odom_cdr(stamp: float, x: float) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
 
 
+def _put(session, key: str, payload: bytes) -> None:
+    """Publish reliably: Zenoh's default congestion control drops samples when the link is busy."""
+    import zenoh
+
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def _wait(predicate, timeout: float = 20.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -93,7 +100,12 @@ def live(request):
     """A service (real pipeline, icp mode) on loopback, a publisher session and a pose subscriber."""
     style = request.param
     port = free_tcp_port()
-    config = load_config(overrides={"service": {"input": {"key_style": style, "max_payload_bytes": 400_000}, "queues": {"lidar_ring": 64}}})
+    # icp mode: these tests are about the transport path; the synthetic IMU (at rest) and odometry (1 m/s)
+    # disagree on purpose-free details a factor graph would weigh
+    config = load_config(overrides={
+        "service": {"input": {"key_style": style, "max_payload_bytes": 400_000}, "queues": {"lidar_ring": 64}},
+        "slam": {"mode": "icp"},
+    })
     config.service.session = loopback_session(port)
     core = ServiceCore(config, make_pipeline(config))
     node = ZenohNode(core).open()
@@ -122,14 +134,14 @@ def test_ros2_cdr_on_ros_keys_is_ingested_and_bad_input_is_counted(live):
     for i in range(n_scans):
         t0 = 100.0 + 0.1 * i
         for j in range(10):  # 100 Hz IMU, then odometry, then the sweep [t0, t0 + 0.099]
-            pub.put(keys["imu"], imu_cdr(t0 + 0.01 * j + 0.01))
-        pub.put(keys["odom"], odom_cdr(t0 + 0.1, 0.1 * (i + 1)))
-        pub.put(keys["lidar"], cloud_cdr(t0, 0.1 * i, nan_rows=50 if i == 3 else 0))
+            _put(pub, keys["imu"], imu_cdr(t0 + 0.01 * j + 0.01))
+        _put(pub, keys["odom"], odom_cdr(t0 + 0.1, 0.1 * (i + 1)))
+        _put(pub, keys["lidar"], cloud_cdr(t0, 0.1 * i, nan_rows=50 if i == 3 else 0))
     assert _wait(lambda: core.status()["handled"]["lidar"] == n_scans), core.status()
     assert _wait(lambda: len(poses) == n_scans)
     status = core.status()
     # samples after the last sweep's end (t0 + 0.099) wait for the next scan: one IMU and one odometry
-    assert status["handled"]["imu"] == 10 * n_scans - 1 and status["handled"]["odom"] == n_scans - 1
+    assert status["handled"]["imu"] == 10 * n_scans - 1 and status["handled"]["odom"] == n_scans - 1, status["errors"]
     assert status["nan_points_dropped"] == 50 and status["dropped_scans"] == 0
     assert [p["seq"] for p in poses] == list(range(1, n_scans + 1))
     assert [round(p["stamp"], 3) for p in poses] == [round(100.0 + 0.1 * i, 3) for i in range(n_scans)]
@@ -138,22 +150,22 @@ def test_ros2_cdr_on_ros_keys_is_ingested_and_bad_input_is_counted(live):
 
     # bad input: every kind is counted, none stops the service
     last_imu = 100.0 + 0.1 * (n_scans - 1) + 0.1
-    pub.put(keys["imu"], b"\x00\x01\x00\x00not-cdr")  # malformed CDR
-    pub.put(keys["lidar"], imu_cdr(200.0))  # wrong type on the lidar key
-    pub.put(keys["lidar"], cloud_cdr(201.0, 0.0, n_per_tree=3000))  # about 580 kB > 400 kB limit
-    pub.put(keys["imu"], imu_cdr(last_imu))  # duplicate of the last IMU sample
-    pub.put(keys["imu"], imu_cdr(50.0))  # backwards in time
-    pub.put(keys["lidar"], cloud_cdr(100.0 + 0.1 * (n_scans - 1), 0.0))  # the last scan again
-    pub.put(keys["lidar"], cloud_cdr(100.0, 0.0))  # an older scan
-    pub.put(keys["lidar"], cloud_cdr(202.0, 0.0, nan_rows=10**6))  # nothing but NaN
+    _put(pub, keys["imu"], b"\x00\x01\x00\x00not-cdr")  # malformed CDR
+    _put(pub, keys["lidar"], imu_cdr(200.0))  # wrong type on the lidar key
+    _put(pub, keys["lidar"], cloud_cdr(201.0, 0.0, n_per_tree=3000))  # about 580 kB > 400 kB limit
+    _put(pub, keys["imu"], imu_cdr(last_imu))  # duplicate of the last IMU sample
+    _put(pub, keys["imu"], imu_cdr(50.0))  # backwards in time
+    _put(pub, keys["lidar"], cloud_cdr(100.0 + 0.1 * (n_scans - 1), 0.0))  # the last scan again
+    _put(pub, keys["lidar"], cloud_cdr(100.0, 0.0))  # an older scan
+    _put(pub, keys["lidar"], cloud_cdr(202.0, 0.0, nan_rows=10**6))  # nothing but NaN
     expected = {"decode_error_imu": 1, "decode_error_lidar": 1, "oversized_lidar": 1, "duplicate_imu": 1, "backwards_imu": 1, "duplicate_lidar": 1, "backwards_lidar": 1, "empty_lidar": 1}
     assert _wait(lambda: all(core.status()["rejected"].get(k, 0) >= v for k, v in expected.items())), json.dumps(core.status()["rejected"])
     rejected = core.status()["rejected"]
     assert {k: rejected.get(k, 0) for k in expected} == expected
 
     # and it still maps: one more good scan goes through
-    pub.put(keys["imu"], imu_cdr(300.0))
-    pub.put(keys["lidar"], cloud_cdr(299.95, 0.9))
+    _put(pub, keys["imu"], imu_cdr(300.0))
+    _put(pub, keys["lidar"], cloud_cdr(299.95, 0.9))
     assert _wait(lambda: core.status()["handled"]["lidar"] == n_scans + 1), core.status()
 
 
@@ -185,11 +197,11 @@ def test_blocking_push_waits_for_the_worker_instead_of_dropping():
 def test_a_scan_waits_for_the_imu_that_covers_its_sweep(live):
     style, core, pub, keys, poses = live
     for j in range(6):  # 400.00 .. 400.05
-        pub.put(keys["imu"], imu_cdr(400.0 + 0.01 * j))
-    pub.put(keys["lidar"], cloud_cdr(400.0, 0.0))  # its sweep ends at 400.099
+        _put(pub, keys["imu"], imu_cdr(400.0 + 0.01 * j))
+    _put(pub, keys["lidar"], cloud_cdr(400.0, 0.0))  # its sweep ends at 400.099
     time.sleep(0.1)  # the rest of the sweep's IMU arrives late, as over a real network
     for j in range(6, 11):  # 400.06 .. 400.10
-        pub.put(keys["imu"], imu_cdr(400.0 + 0.01 * j))
+        _put(pub, keys["imu"], imu_cdr(400.0 + 0.01 * j))
     assert _wait(lambda: core.status()["handled"]["lidar"] == 1), core.status()
     # the pipeline had every IMU sample up to the sweep's end (10), not only the 6 that came first
     assert core.pipeline_stats["imu"] == 10
