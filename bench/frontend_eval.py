@@ -32,7 +32,7 @@ def run_ours(simulation, deskew: bool = True, anchor=None):
     from slam.pipeline import Pipeline
     from treeslam.config import load_config
 
-    pipeline = Pipeline(load_config(overrides={"slam": {"deskew": deskew}}), anchor=anchor)
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "icp", "deskew": deskew}}), anchor=anchor)
     timing = run_events(pipeline, simulation.events())
     result = pipeline.finish(estimate_trees=False)
     return result, timing

@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument("--speed", type=float, default=1.0)
     parser.add_argument("--duration", type=float, default=300.0)
     parser.add_argument("--peer-scans", type=int, default=200)
+    parser.add_argument("--log-every", type=int, default=600, help="log RSS and map sizes every this many scans")
     args = parser.parse_args()
 
     from kiss_icp.config import load_config as kiss_config
@@ -47,7 +48,7 @@ def main() -> None:
 
     ts = typestore("ros2")
     simulation = Simulation(make_config(None, site=args.site, trajectory="loop", duration_s=args.duration, speed_m_s=args.speed))
-    pipeline = Pipeline(load_config())
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "icp"}}))  # the front end alone
     kcfg = kiss_config(None)
     kcfg.data.max_range, kcfg.data.min_range, kcfg.mapping.voxel_size = 60.0, 1.0, 0.6
     kiss = KissICP(kcfg)
@@ -55,27 +56,29 @@ def main() -> None:
               "imu": (imu_to_ros, imu_from_ros, "sensor_msgs/msg/Imu"),
               "odom": (odom_to_ros, odom_from_ros, "nav_msgs/msg/Odometry")}
     handlers = {"scan": pipeline.handle_scan, "imu": pipeline.handle_imu, "odom": pipeline.handle_odom}
-    scan_ms, kiss_ms, handling_s, rss_log = [], [], 0.0, []
+    scan_ms, scan_cpu_ms, kiss_ms, handling_s, cpu_s, rss_log = [], [], [], 0.0, 0.0, []
     n_points = 0
     t_first = None
     for kind, t, msg in simulation.events():
         to_ros, from_ros, msgtype = encode[kind]
         raw = ts.serialize_cdr(to_ros(msg, ts), msgtype)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         typed = from_ros(ts.deserialize_cdr(raw, msgtype))
         handlers[kind](t, typed)
         dt = time.perf_counter() - t0
+        cpu_s += time.process_time() - c0
         handling_s += dt
         if kind != "scan":
             continue
         scan_ms.append(1e3 * dt)
+        scan_cpu_ms.append(1e3 * (time.process_time() - c0))
         n_points += len(typed)
         t_first = t if t_first is None else t_first
         if len(scan_ms) <= args.peer_scans:
             k0 = time.perf_counter()
             kiss.register_frame(typed.points.astype(np.float64), typed.times.astype(np.float64))
             kiss_ms.append(1e3 * (time.perf_counter() - k0))
-        if len(scan_ms) % 600 == 0:
+        if len(scan_ms) % args.log_every == 0:
             rss_log.append((len(scan_ms) / 10.0, rss_mb(), len(pipeline.map), len(pipeline.local_map)))
     scan_ms = np.asarray(scan_ms)
     n = len(scan_ms)
@@ -84,10 +87,12 @@ def main() -> None:
     print(f"{args.site} loop at {args.speed} m/s: {n} scans ({n / 10:.0f} s of driving), {n_points / n:.0f} points per scan, "
           f"{stats['fallbacks']} fallbacks, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"per scan (decode + pipeline): median {np.median(scan_ms):.1f} ms, p99 {np.percentile(scan_ms, 99):.1f} ms, max {scan_ms.max():.1f} ms")
+    print(f"per scan, process CPU time: median {np.median(scan_cpu_ms):.1f} ms, p99 {np.percentile(scan_cpu_ms, 99):.1f} ms")
     rate = n / handling_s
-    print(f"end to end (scans, IMU, odometry): {rate:.1f} scans/s = {rate / 10:.2f}x real time")
+    print(f"end to end (scans, IMU, odometry): {rate:.1f} scans/s = {rate / 10:.2f}x real time on the wall clock; "
+          f"{n / cpu_s:.1f} scans per CPU-second = {n / cpu_s / 10:.2f}x real time")
     for minute, rss, map_pts, local in rss_log:
-        print(f"  after {minute:5.0f} s: RSS {rss:7.0f} MB, map {map_pts} points, local map {local} points")
+        print(f"  after {minute:5.0f} s of driving: RSS {rss:7.0f} MB, map {map_pts} points, local map {local} points")
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB (simulator included); "
           f"map {len(pipeline.map)} points ({pipeline.map.nbytes / 1e6:.0f} MB), local map {len(pipeline.local_map)} points")
     ours_first = np.median(scan_ms[: len(kiss_ms)])

@@ -100,7 +100,7 @@ def test_corrupted_and_empty_clouds_and_missing_imu_still_map(tmp_path):
     path = write_bag(tmp_path / "d.bag", longer, fmt="ros1", with_imu=False, scan_override=corrupt)
     out = tmp_path / "out"
     out.mkdir()
-    result = map_bag(path, out, load_config(), estimate_trees=False)
+    result = map_bag(path, out, load_config(overrides={"slam": {"mode": "icp"}}), estimate_trees=False)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True
     assert summary["skipped_decode_error_scan"] == 1 and summary["skipped_empty_scan"] == 1

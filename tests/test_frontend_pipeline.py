@@ -25,8 +25,12 @@ def mature_drive():
     return sim, list(sim.events())
 
 
+ICP = {"slam": {"mode": "icp"}}
+"""The front end alone: these tests do not depend on which mode is the default."""
+
+
 def _run(events, **slam):
-    pipeline = Pipeline(load_config(overrides={"slam": slam} if slam else None))
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "icp", **slam}}))
     results = []
     for kind, t, msg in events:
         if kind == "scan":
@@ -107,7 +111,7 @@ def test_information_matrix_is_weak_along_a_corridor():
     walls = np.column_stack([x, np.where(rng.random(n) < 0.5, -2.0, 2.0), rng.uniform(0, 3, n)])
     floor = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-2, 2, n), np.zeros(n)])
     cloud = np.vstack([walls, floor]) + rng.normal(0, 0.005, (2 * n, 3))
-    cfg = load_config().slam
+    cfg = load_config(overrides=ICP).slam
     local = LocalMap(cfg.local_map_voxel, cfg.local_map_radius)
     local.insert(cloud, np.zeros(3))
     reg = register_scan(local, preprocess(cloud[::2], cfg.registration_voxel), np.eye(4), cfg.model_copy(update={"max_condition_number": 1e12}))
@@ -134,7 +138,7 @@ def test_map_command_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
     drive = simulate_drive(duration=2.0, speed=1.0, azimuth_step_deg=0.8)
     bag = write_bag(tmp_path / "d.bag", drive, fmt="ros1")
     out = tmp_path / "out"
-    assert _cli(["map", str(bag), "--out", str(out), "--no-trees", "--quiet"]) == 0
+    assert _cli(["map", str(bag), "--out", str(out), "--no-trees", "--quiet", "--mode", "icp"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("mapped 20 scans at") and "0 odometry fallbacks" in line
     for name in ("trajectory.tum", "map.ply", "trees.csv", "config.yaml", "summary.json"):
@@ -155,7 +159,7 @@ def test_map_command_writes_outputs_and_refuses_to_overwrite(tmp_path, capsys):
     from treeslam.tum import write_tum
 
     write_tum(tmp_path / "truth.tum", drive.truth_stamps, drive.truth_poses)
-    assert _cli(["map", str(bag), "--out", str(tmp_path / "anchored"), "--no-trees", "--quiet", "--anchor", str(tmp_path / "truth.tum")]) == 0
+    assert _cli(["map", str(bag), "--out", str(tmp_path / "anchored"), "--no-trees", "--quiet", "--mode", "icp", "--anchor", str(tmp_path / "truth.tum")]) == 0
     stamps, poses = read_tum(tmp_path / "anchored" / "trajectory.tum")
     truth = interpolate_poses(drive.truth_stamps, drive.truth_poses, stamps)
     np.testing.assert_allclose(poses[0], truth[0], atol=1e-6)
@@ -173,7 +177,7 @@ def test_interrupted_run_writes_what_it_has_marked_incomplete(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        map_bag(bag, out, load_config(), on_progress=interrupt, estimate_trees=False)
+        map_bag(bag, out, load_config(overrides=ICP), on_progress=interrupt, estimate_trees=False)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and summary["scans"] == 8
     from treeslam.tum import read_tum
@@ -213,7 +217,7 @@ def test_checkpoint_and_restore_continue_exactly_where_the_run_stopped(mature_dr
     half = len(events) // 2
     straight, straight_results = _run(events)
     first, _ = _run(events[:half])
-    resumed = Pipeline(load_config())
+    resumed = Pipeline(load_config(overrides=ICP))
     resumed.restore(pickle.loads(pickle.dumps(first.state())))
     later = []
     for kind, t, msg in events[half:]:
