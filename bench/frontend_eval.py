@@ -180,8 +180,9 @@ def main() -> None:
         for r in fast:
             for tag, label in (("ours", "on"), ("ours_nodeskew", "off")):
                 print(f"| {r['site']} | {r['trajectory']} | {label} | {r[f'{tag}_ape']:.3f} | {r[f'{tag}_spread_cm']:.2f} | {_dbh_cell(r.get(f'{tag}_dbh'))} |")
-    wins = sum(r["ours_ape"] < r["kiss_ape"] for r in rows)
-    print(f"\nours has lower APE than KISS-ICP on {wins} of {len(rows)} runs")
+    if not args.no_peer:
+        wins = sum(r["ours_ape"] < r["kiss_ape"] for r in rows)
+        print(f"\nours has lower APE than KISS-ICP on {wins} of {len(rows)} runs")
 
 
 if __name__ == "__main__":

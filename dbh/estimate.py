@@ -140,23 +140,29 @@ def select_slices(
         hag = ground.height_above_ground(points)
         near = np.abs(hag - config.breast_height_m) <= thickness / 2.0 + SELECTION_MARGIN_M
         points = points[near]
-    order = np.argsort(points[:, 0], kind="stable")
-    xs = points[order, 0]
     chunks_points, chunks_index = [], []
+    if T and len(points):
+        from scipy.spatial import cKDTree
+
+        half = np.array([[0.5 * (b.xmax - b.xmin), 0.5 * (b.ymax - b.ymin)] for b in boxes])
+        # one KD-tree query per box (in C) for the points within the box's circumscribed circle
+        near_lists = cKDTree(points[:, :2]).query_ball_point(centers, np.hypot(half[:, 0], half[:, 1]))
+    else:
+        near_lists = [[] for _ in boxes]
     for t, box in enumerate(boxes):
         if not covered[t]:
             status[t] = "outside_map"
             reason[t] = "the box centre is not over the map's ground"
             continue
-        lo = int(np.searchsorted(xs, box.xmin, side="left"))
-        hi = int(np.searchsorted(xs, box.xmax, side="right"))
-        if hi <= lo:
+        if not near_lists[t]:
             continue
-        candidate = points[order[lo:hi]]
+        candidate = points[np.asarray(near_lists[t], np.int64)]
         z_lo = max(breast_z[t] - thickness / 2.0, box.zmin)
         z_hi = min(breast_z[t] + thickness / 2.0, box.zmax)
         keep = (
-            (candidate[:, 1] >= box.ymin)
+            (candidate[:, 0] >= box.xmin)
+            & (candidate[:, 0] <= box.xmax)
+            & (candidate[:, 1] >= box.ymin)
             & (candidate[:, 1] <= box.ymax)
             & (candidate[:, 2] >= z_lo)
             & (candidate[:, 2] <= z_hi)
