@@ -27,6 +27,9 @@ class Frame:
     T_prev_curr: np.ndarray
     status: str = "ok"
     reason: str = ""
+    detection_cloud_base: np.ndarray | None = None
+    """(M,3) float32 the deskewed cloud at the map resolution (``slam.map_voxel``) in the base frame,
+    for trunk detection; None for frames that do not add to the map (fallbacks, skipped map updates, icp mode)."""
 
 
 @dataclass(frozen=True)

@@ -203,6 +203,7 @@ class Pipeline:
             self.counters["local_map_resets"] += 1
             self._consecutive_fallbacks = 0
         clock = self._lap("register", clock)
+        detection_cloud = None
         if status == "ok":
             self.counters["registered"] += 1
             source_points = np.asarray(source.points())[:, :3]
@@ -211,7 +212,8 @@ class Pipeline:
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = cloud_base[ranges <= slam.map_max_range]
                 if self._keep_clouds:
-                    self._clouds.append((stamp, voxel_downsample(near, slam.map_voxel)))
+                    detection_cloud = voxel_downsample(near, slam.map_voxel)
+                    self._clouds.append((stamp, detection_cloud))
                 else:
                     self.map.insert(transform_points(T, near.astype(np.float64)))
                 clock = self._lap("map", clock)
@@ -226,6 +228,7 @@ class Pipeline:
             T_prev_curr=T_prev_curr,
             status=status,
             reason=reason,
+            detection_cloud_base=detection_cloud,
         )
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
