@@ -29,8 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass
-from types import SimpleNamespace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -62,7 +61,7 @@ class RecordingBackend:
         dense = clouds[-1][1] if clouds and clouds[-1][0] == frame.stamp else None
         if dense is not None:
             dense = dense[np.linalg.norm(dense[:, :2], axis=1) <= 16.0]
-        record = SimpleNamespace(**{k: getattr(frame, k) for k in frame.__dataclass_fields__}, detection_cloud_base=dense)
+        record = replace(frame, detection_cloud_base=dense)
         self.events.append(("frame", record))
         return FrameResult(T_world_base=frame.T_world_base, is_keyframe=False)
 

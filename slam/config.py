@@ -13,7 +13,7 @@ from treeslam.config_base import StrictModel
 class SlamConfig(StrictModel):
     """Mapping parameters: the front end's registration, local map and fallbacks."""
 
-    mode: Literal["icp", "graph"] = "icp"
+    mode: Literal["icp", "graph"] = "graph"
     """``icp``: the paper's scan-to-map ICP mapper (Algorithm 1); ``graph``: the GTSAM factor graph back end."""
     deskew: bool = True
     """Move every point of a sweep to the scan's stamp using the motion prior (False reproduces the paper)."""

@@ -17,6 +17,7 @@ from typing import Iterable
 
 import numpy as np
 
+from dbh.io import write_map_ply
 from slam.pipeline import MapResult, Pipeline
 from treeslam.config import dump_config
 from treeslam.progress import ProgressCallback
@@ -24,23 +25,12 @@ from treeslam.tum import write_tum
 
 log = logging.getLogger(__name__)
 
-def write_ply(path: str | Path, points: np.ndarray) -> None:
-    """Binary little-endian PLY with float32 x, y, z."""
-    points = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
-    )
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(points.astype("<f4").tobytes())
-
 
 def read_ply_points(path: str | Path) -> np.ndarray:
-    """Points (N,3) float32 of a PLY written by ``write_ply`` (or any PLY open3d reads)."""
-    import open3d as o3d
+    """Points (N,3) float32 of a ``map.ply`` (or any map ``dbh.io.read_map`` reads)."""
+    from dbh.io import read_map
 
-    return np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32)
+    return np.asarray(read_map(path).points, np.float32)
 
 
 def write_trees_csv(path: str | Path, result: MapResult) -> None:
@@ -54,7 +44,7 @@ def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None
     """Write trajectory.tum, map.ply, trees.csv, config.yaml and summary.json into ``out`` (which exists)."""
     out = Path(out)
     write_tum(out / "trajectory.tum", result.stamps, result.poses)
-    write_ply(out / "map.ply", result.map_points)
+    write_map_ply(out / "map.ply", result.map_points)
     write_trees_csv(out / "trees.csv", result)
     dump_config(config, out)
     summary = {"complete": bool(result.complete), "mode": config.slam.mode, **{k: v for k, v in result.stats.items()}}

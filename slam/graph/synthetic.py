@@ -9,7 +9,6 @@ odometry drifts differently, the IMU is exact up to an optional bias.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -73,11 +72,10 @@ class Scenario:
         for i, (t, T) in enumerate(zip(self.stamps, self.front)):
             failed = fail_every and i % fail_every == fail_every - 1
             rel = np.eye(4) if i == 0 else invert_se3(self.front[i - 1]) @ T
-            frame = Frame(float(t), T.copy(), None if failed else info, np.zeros((1, 3), np.float32), rel,
-                          "odometry_fallback" if failed else "ok", "synthetic_failure" if failed else "")
             # the detector reads the truth; it only needs a non-empty dense cloud to be called
-            out.append(SimpleNamespace(**{k: getattr(frame, k) for k in frame.__dataclass_fields__},
-                                       detection_cloud_base=np.zeros((1, 3), np.float32)))
+            out.append(Frame(float(t), T.copy(), None if failed else info, np.zeros((1, 3), np.float32), rel,
+                             "odometry_fallback" if failed else "ok", "synthetic_failure" if failed else "",
+                             detection_cloud_base=np.zeros((1, 3), np.float32)))
         return out
 
 
