@@ -41,8 +41,13 @@ stamp=".venv/.treeslam-setup"
 want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "setup: installing treeslam and its Python dependencies into .venv (first run takes a few minutes)" >&2
-  .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "^WARNING: Location" >&2 || true
-  .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 | grep -v "^WARNING: Location" >&2 || true
+  log=".venv/pip-install.log"
+  if ! { .venv/bin/python -m pip install --disable-pip-version-check --upgrade pip \
+         && .venv/bin/python -m pip install --disable-pip-version-check -e ".[test]"; } > "$log" 2>&1; then
+    grep -v "^WARNING: Location" "$log" | tail -40 >&2
+    echo "setup: pip install failed; the whole log is in $log" >&2
+    exit 1
+  fi
   .venv/bin/python -c "import treeslam, gtsam, open3d, zenoh, rosbags, small_gicp" \
     || { echo "setup: the Python install failed; see the messages above" >&2; exit 1; }
   echo "$want" > "$stamp"

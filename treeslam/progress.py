@@ -6,6 +6,7 @@ CLI passes one made by ``progress_bar`` (tqdm on stderr).
 
 from __future__ import annotations
 
+import sys
 from contextlib import contextmanager
 from typing import Callable, Iterator
 
@@ -25,12 +26,13 @@ def progress_bar(desc: str, unit: str = "it", enabled: bool = True) -> Iterator[
 
     def update(done: int, total: int) -> None:
         if not bars:
-            bars.append(tqdm(desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, leave=True))
+            # redraw often on a terminal, rarely into a log file
+            interval = 0.2 if sys.stderr.isatty() else 10.0
+            bars.append(tqdm(desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True, leave=True, mininterval=interval))
         bar = bars[0]
         if total and bar.total != total:
             bar.total = total
-        bar.n = done
-        bar.refresh()
+        bar.update(done - bar.n)  # honours mininterval, unlike refresh()
 
     try:
         yield update
