@@ -30,6 +30,7 @@ def rss_mb() -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=None, help="YAML config for the pipeline (its slam.mode is forced to icp)")
     parser.add_argument("--site", default="mature")
     parser.add_argument("--speed", type=float, default=1.0)
     parser.add_argument("--duration", type=float, default=300.0)
@@ -48,7 +49,7 @@ def main() -> None:
 
     ts = typestore("ros2")
     simulation = Simulation(make_config(None, site=args.site, trajectory="loop", duration_s=args.duration, speed_m_s=args.speed))
-    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "icp"}}))  # the front end alone
+    pipeline = Pipeline(load_config(args.config, overrides={"slam": {"mode": "icp"}}))  # the front end alone
     kcfg = kiss_config(None)
     kcfg.data.max_range, kcfg.data.min_range, kcfg.mapping.voxel_size = 60.0, 1.0, 0.6
     kiss = KissICP(kcfg)
