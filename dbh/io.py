@@ -125,40 +125,48 @@ def write_map_ply(path: str | Path, points: np.ndarray) -> None:
         fh.write(points.astype("<f4").tobytes())
 
 
-def read_boxes(path: str | Path) -> list[TreeBox]:
-    """Boxes CSV ``tree_id,xmin,ymin,zmin,xmax,ymax,zmax``; malformed rows raise ``InputError`` with the line."""
+def _csv_rows(path: str | Path, required: tuple[str, ...], what: str) -> tuple[Path, list[str], list[tuple[int, list[str]]]]:
+    """The header and the non-blank rows (with their line numbers) of a CSV file.
+
+    A missing or empty file, or a missing required column, raises ``InputError`` naming the file.
+    """
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"boxes file not found: {path}")
+        raise InputError(f"{what} file not found: {path}")
     with open(path, newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
-            raise InputError(f"{path}: the boxes file is empty")
+            raise InputError(f"{path}: the {what} file is empty")
         header = [h.strip() for h in header]
-        missing = [c for c in BOX_COLUMNS if c not in header]
+        missing = [c for c in required if c not in header]
         if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(BOX_COLUMNS)}")
-        where = [header.index(c) for c in BOX_COLUMNS]
-        boxes, seen = [], set()
-        for line_number, row in enumerate(reader, 2):
-            if not row or all(not f.strip() for f in row):
-                continue
-            try:
-                values = [row[i].strip() for i in where]
-                tree_id = int(values[0])
-                coords = [float(v) for v in values[1:]]
-            except (IndexError, ValueError):
-                raise InputError(f"{path}:{line_number}: malformed box row {','.join(row)[:80]!r}") from None
-            if not all(math.isfinite(v) for v in coords):
-                raise InputError(f"{path}:{line_number}: box {tree_id} has a non-finite coordinate")
-            xmin, ymin, zmin, xmax, ymax, zmax = coords
-            if xmin >= xmax or ymin >= ymax or zmin >= zmax:
-                raise InputError(f"{path}:{line_number}: box {tree_id} has a min not below its max")
-            if tree_id in seen:
-                raise InputError(f"{path}:{line_number}: tree_id {tree_id} appears twice")
-            seen.add(tree_id)
-            boxes.append(TreeBox(tree_id, xmin, ymin, zmin, xmax, ymax, zmax))
+            raise InputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(required)}")
+        rows = [(n, row) for n, row in enumerate(reader, 2) if row and any(f.strip() for f in row)]
+    return path, header, rows
+
+
+def read_boxes(path: str | Path) -> list[TreeBox]:
+    """Boxes CSV ``tree_id,xmin,ymin,zmin,xmax,ymax,zmax``; malformed rows raise ``InputError`` with the line."""
+    path, header, rows = _csv_rows(path, BOX_COLUMNS, "boxes")
+    where = [header.index(c) for c in BOX_COLUMNS]
+    boxes, seen = [], set()
+    for line_number, row in rows:
+        try:
+            values = [row[i].strip() for i in where]
+            tree_id = int(values[0])
+            coords = [float(v) for v in values[1:]]
+        except (IndexError, ValueError):
+            raise InputError(f"{path}:{line_number}: malformed box row {','.join(row)[:80]!r}") from None
+        if not all(math.isfinite(v) for v in coords):
+            raise InputError(f"{path}:{line_number}: box {tree_id} has a non-finite coordinate")
+        xmin, ymin, zmin, xmax, ymax, zmax = coords
+        if xmin >= xmax or ymin >= ymax or zmin >= zmax:
+            raise InputError(f"{path}:{line_number}: box {tree_id} has a min not below its max")
+        if tree_id in seen:
+            raise InputError(f"{path}:{line_number}: tree_id {tree_id} appears twice")
+        seen.add(tree_id)
+        boxes.append(TreeBox(tree_id, xmin, ymin, zmin, xmax, ymax, zmax))
     if not boxes:
         raise InputError(f"{path}: the boxes file has a header but no boxes")
     return boxes
@@ -221,26 +229,13 @@ TEXT_COLUMNS = {"status", "reason", "species", "cylinder_diameters_m"}
 
 
 def _read_table(path: str | Path, required: tuple[str, ...], what: str) -> TreeTable:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{what} file not found: {path}")
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise InputError(f"{path}: the {what} file is empty")
-        header = [h.strip() for h in header]
-        missing = [c for c in required if c not in header]
-        if missing:
-            raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
-        data = {h: [] for h in header}
-        for line_number, row in enumerate(reader, 2):
-            if not row or all(not f.strip() for f in row):
-                continue
-            if len(row) != len(header):
-                raise InputError(f"{path}:{line_number}: {len(row)} fields, the header has {len(header)}")
-            for h, value in zip(header, row):
-                data[h].append(value.strip())
+    path, header, rows = _csv_rows(path, required, what)
+    data = {h: [] for h in header}
+    for line_number, row in rows:
+        if len(row) != len(header):
+            raise InputError(f"{path}:{line_number}: {len(row)} fields, the header has {len(header)}")
+        for h, value in zip(header, row):
+            data[h].append(value.strip())
     columns = {}
     for h, values in data.items():
         if h in TEXT_COLUMNS:
