@@ -43,16 +43,13 @@ class ReplayResult:
 
 def make_pipeline(config, bag_info=None):
     """A ``Pipeline`` with the bag's /tf_static extrinsics when it has them, else the config's."""
+    from slam.bag import bag_extrinsics
     from slam.frame import Extrinsics
     from slam.pipeline import Pipeline
 
-    extrinsics = Extrinsics.from_sensors(config.sensors)
     if bag_info is not None and config.sensors.use_tf_static:
-        extrinsics = Extrinsics(
-            bag_info.T_base_lidar if bag_info.T_base_lidar is not None else extrinsics.T_base_lidar,
-            bag_info.T_base_imu if bag_info.T_base_imu is not None else extrinsics.T_base_imu,
-        )
-    return Pipeline(config, extrinsics)
+        return Pipeline(config, bag_extrinsics(bag_info, config.sensors))
+    return Pipeline(config, Extrinsics.from_sensors(config.sensors))
 
 
 def feed_events(core: ServiceCore, events: Iterable[tuple[str, float, object]], rate: float | None = None, on_progress: ProgressCallback | None = None, total_scans: int = 0) -> int:
