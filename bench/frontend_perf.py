@@ -56,7 +56,6 @@ def main() -> None:
     encode = {"scan": (scan_to_ros, scan_from_ros, "sensor_msgs/msg/PointCloud2"),
               "imu": (imu_to_ros, imu_from_ros, "sensor_msgs/msg/Imu"),
               "odom": (odom_to_ros, odom_from_ros, "nav_msgs/msg/Odometry")}
-    handlers = {"scan": pipeline.handle_scan, "imu": pipeline.handle_imu, "odom": pipeline.handle_odom}
     scan_ms, scan_cpu_ms, kiss_ms, handling_s, cpu_s, rss_log = [], [], [], 0.0, 0.0, []
     n_points = 0
     t_first = None
@@ -65,7 +64,7 @@ def main() -> None:
         raw = ts.serialize_cdr(to_ros(msg, ts), msgtype)
         t0, c0 = time.perf_counter(), time.process_time()
         typed = from_ros(ts.deserialize_cdr(raw, msgtype))
-        handlers[kind](t, typed)
+        pipeline.handle(kind, t, typed)
         dt = time.perf_counter() - t0
         cpu_s += time.process_time() - c0
         handling_s += dt

@@ -91,12 +91,7 @@ def record(site: str, speed: float, seed: int, duration: float | None):
     pipeline.backend = recorder
     started = time.perf_counter()
     for kind, t, msg in sim.events():
-        if kind == "scan":
-            pipeline.handle_scan(t, msg)
-        elif kind == "imu":
-            pipeline.handle_imu(t, msg)
-        else:
-            pipeline.handle_odom(t, msg)
+        pipeline.handle(kind, t, msg)
     front_seconds = time.perf_counter() - started
     return config, sim, pipeline, recorder, front_seconds
 

@@ -58,17 +58,13 @@ def run_events(pipeline: Pipeline, events: Iterable[tuple[str, float, object]], 
     scan_times: list[float] = []
     done = 0
     for kind, t, msg in events:
+        t0 = time.perf_counter()
+        pipeline.handle(kind, t, msg)
         if kind == "scan":
-            t0 = time.perf_counter()
-            pipeline.handle_scan(t, msg)
             scan_times.append(time.perf_counter() - t0)
             done += 1
             if on_progress is not None:
                 on_progress(done, total_scans)
-        elif kind == "imu":
-            pipeline.handle_imu(t, msg)
-        elif kind == "odom":
-            pipeline.handle_odom(t, msg)
     arr = np.asarray(scan_times) if scan_times else np.zeros(1)
     return {"scan_time_median_s": float(np.median(arr)), "scan_time_p99_s": float(np.percentile(arr, 99)), "scan_time_total_s": float(arr.sum())}
 

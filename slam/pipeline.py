@@ -151,6 +151,20 @@ class Pipeline:
         self._recent_odom = []
         return T_odom_base @ self.motion.relative_motion(odom.stamp, stamp)
 
+    def handle(self, kind: str, t: float, msg) -> ScanResult | None:
+        """Route one time-ordered ``(kind, t, msg)`` event ("scan", "imu" or "odom") to its handler.
+
+        The one dispatch every event source (bags, the simulator, tests) uses; returns the
+        ``ScanResult`` of a scan, None otherwise.
+        """
+        if kind == "scan":
+            return self.handle_scan(t, msg)
+        if kind == "imu":
+            return self.handle_imu(t, msg)
+        if kind == "odom":
+            return self.handle_odom(t, msg)
+        raise ValueError(f"unknown event kind {kind!r}; expected scan, imu or odom")
+
     def handle_scan(self, t: float, msg: Scan) -> ScanResult:
         """Register one sweep; returns its pose and status (skipped scans leave the trajectory untouched)."""
         slam = self.config.slam

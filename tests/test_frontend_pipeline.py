@@ -33,12 +33,9 @@ def _run(events, **slam):
     pipeline = Pipeline(load_config(overrides={"slam": {"mode": "icp", **slam}}))
     results = []
     for kind, t, msg in events:
+        result = pipeline.handle(kind, t, msg)
         if kind == "scan":
-            results.append(pipeline.handle_scan(t, msg))
-        elif kind == "imu":
-            pipeline.handle_imu(t, msg)
-        else:
-            pipeline.handle_odom(t, msg)
+            results.append(result)
     return pipeline, results
 
 
@@ -221,12 +218,9 @@ def test_checkpoint_and_restore_continue_exactly_where_the_run_stopped(mature_dr
     resumed.restore(pickle.loads(pickle.dumps(first.state())))
     later = []
     for kind, t, msg in events[half:]:
+        result = resumed.handle(kind, t, msg)
         if kind == "scan":
-            later.append(resumed.handle_scan(t, msg))
-        elif kind == "imu":
-            resumed.handle_imu(t, msg)
-        else:
-            resumed.handle_odom(t, msg)
+            later.append(result)
     assert later and resumed.stats()["scans"] == straight.stats()["scans"]
     for a, b in zip(later, straight_results[-len(later):]):
         np.testing.assert_allclose(a.T_world_base, b.T_world_base, atol=1e-6)
@@ -234,3 +228,10 @@ def test_checkpoint_and_restore_continue_exactly_where_the_run_stopped(mature_dr
 
     with pytest.raises(StateError, match="mode"):
         Pipeline(load_config(overrides={"slam": {"mode": "graph"}})).restore(first.state())
+
+
+def test_handle_routes_events_and_refuses_an_unknown_kind():
+    pipeline = Pipeline(load_config(overrides=ICP))
+    with pytest.raises(ValueError, match="unknown event kind 'gps'"):
+        pipeline.handle("gps", 0.0, None)
+    assert pipeline.stats()["scans"] == 0

@@ -22,7 +22,7 @@ def mature_drive():
     simulation = Simulation(config)
     pipeline = Pipeline(config, anchor=simulation.truth_trajectory())
     for kind, t, msg in simulation.events():
-        getattr(pipeline, f"handle_{kind}")(t, msg)
+        pipeline.handle(kind, t, msg)
     return simulation, pipeline
 
 
