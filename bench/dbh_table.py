@@ -95,22 +95,121 @@ NOTES = """
 * **Plausibility (ours, not the paper's)**: a cylinder is rejected when it leans more than 35 deg, when more than
   a quarter of its inliers' count lies well inside it, or when its diameter exceeds 2 m; a tree is fit_failed
   when fewer than half of its sub-slices give a cylinder or when they disagree (robust spread > 25 %).
-* **dbh_sigma_m**: 1.2533 (median) x sqrt((spread^2 + mean fit variance) / k), the spread being the standard
-  deviation of the k sub-slice diameters and the fit variance the diameter variance of each Levenberg-Marquardt
-  fit (s^2 (J^T J)^-1), combined with a systematic term model_error_ratio (0.3) x the median RMS residual.
+* **dbh_sigma_m**: sqrt(stat^2 + model^2 + shape^2 + map^2): the sub-slice spread with Student's t and the fits'
+  own errors, 0.3 x the RMS residual, the out-of-roundness a partial arc cannot see, and the shell thickness beyond
+  the sensor's (map error); see "dbh_sigma_m: the model" below.
+
+## dbh_sigma_m: the model, its calibration, and its coverage (issue 3)
+
+`sigma^2 = stat^2 + model^2 + shape^2 + map^2` (`dbh.estimate._vote`), four independent error sources:
+
+* **stat** = f sqrt((t_{k-1}^2 s_d^2 + s_fit^2) / k): the vote's statistical error over the k sub-slices that gave a
+  cylinder; s_d the standard deviation of their diameters, s_fit the RMS of each Levenberg-Marquardt fit's own standard
+  error (s^2 (J^T J)^-1, which already grows on a short arc), t_{k-1} Student's t at 84.13 % with k - 1 degrees of freedom
+  (s_d is itself estimated from k values: 1.84 for k = 2, 1.14 for k = 5), f = 1.2533 for V_median.
+* **model** = `model_error_ratio` (0.3) x the median RMS residual: a least-squares fit runs through the bark's relief, a
+  tape rides on its ridges; the same at every height, so voting does not average it.
+* **shape** = `out_of_roundness` (0.0375) x DBH x the median `dbh.fit.roundness_sensitivity`: an oval (n = 2) or lobed
+  (n = 3) stem seen over part of its circumference is measured rounder or flatter than its mean. The sensitivity is the
+  constant term of the least-squares regression of cos(n (theta - phi)) on (1, cos theta, sin theta) over the angles of the
+  fit's inliers, RMS over the phase phi: 0 for a stem seen all around, 1.0 (n = 2) on a 180-degree arc, 1.8 on a
+  90-degree arc (a real C_NLS fit of 3 %-oval stems gives 0.98 and 1.80: `tests/test_dbh_sigma.py`).
+* **map** = sqrt(max(shell^2 - `surface_noise_m`^2, 0)): the shell thickness (`dbh.fit.shell_thickness`, 1.4826 x the
+  median |radial residual| of every point within 3 eps of the cylinder, not truncated by RANSAC's eps) beyond what the
+  sensor gives a well-registered stem (0.015 m: 13.5-15.3 mm, 10th-90th percentile, on the seed-1 truth-pose maps) is
+  evidence of map error, a smeared or doubled stem; a surface displaced by delta moves the diameter by about delta
+  (ratio 1, fixed by that argument, not fitted). SLAM maps of 30 s drives have 19-30 mm shells.
+
+Calibration: `model_error_ratio` and `out_of_roundness` by Gaussian maximum likelihood (every map weighted alike) on
+seed 1 (the four truth-pose loops, the four 30 s truth-pose drives and the mature seed-1 SLAM map), `surface_noise_m`
+from the seed-1 truth-pose shells. Held out: seed 2 (eight truth-pose maps) and a SLAM map of another site and seed
+(mixed, seed 2). Command: `nice -n 10 .venv/bin/python bench/dbh_sigma.py` (maps built once, about 10 minutes, then
+cached under `runs/cache/`; a rerun takes about a minute). "Before" is the same benchmark on the code of commit 6c4b784
+(sigma = f sqrt((s_d^2 + s_fit^2) / k) combined with 0.3 x RMS), on the same maps.
+
+| split | map | site | seed | trees | RMSE cm | bias cm | within 1 sigma before -> after | within 2 sigma before -> after | median abs(error)/sigma before -> after |
+|---|---|---|---|---|---|---|---|---|---|
+| held out | truth poses, loop | young | 2 | 60 | 0.26 | -0.15 | 88 -> 92 % | 100 -> 100 % | 0.48 -> 0.40 |
+| held out | truth poses, loop | mixed | 2 | 60 | 0.42 | -0.31 | 68 -> 80 % | 93 -> 97 % | 0.74 -> 0.60 |
+| held out | truth poses, loop | mature | 2 | 60 | 0.38 | -0.29 | 65 -> 80 % | 98 -> 100 % | 0.83 -> 0.62 |
+| held out | truth poses, loop | maple | 2 | 60 | 0.72 | -0.64 | 25 -> 43 % | 65 -> 90 % | 1.68 -> 1.12 |
+| held out | truth poses, 30 s | young | 2 | 64 | 1.01 | -0.78 | 44 -> 52 % | 79 -> 91 % | 1.30 -> 0.99 |
+| held out | truth poses, 30 s | mixed | 2 | 40 | 0.92 | -0.75 | 34 -> 52 % | 71 -> 92 % | 1.35 -> 0.88 |
+| held out | truth poses, 30 s | mature | 2 | 37 | 0.65 | -0.40 | 57 -> 78 % | 84 -> 100 % | 0.69 -> 0.42 |
+| held out | truth poses, 30 s | maple | 2 | 68 | 1.02 | -0.82 | 22 -> 53 % | 59 -> 93 % | 1.78 -> 0.94 |
+| held out | SLAM (graph), 30 s at 1 m/s | mixed | 2 | 37 | 1.19 | -0.98 | 38 -> 86 % | 65 -> 100 % | 1.30 -> 0.55 |
+| calibration | SLAM (graph), 30 s at 1 m/s | mature | 1 | 33 | 1.82 | -1.56 | 16 -> 70 % | 47 -> 100 % | 2.16 -> 0.65 |
+
+Pooled, held out: truth-pose loops 61.7 -> 73.8 % within 1 sigma (89.2 -> 96.7 % within 2); truth-pose 30 s drives
+37.3 -> 56.9 % (71.8 -> 93.3 %); SLAM 37.8 -> 86.5 % (64.9 -> 100 %). Calibration split (seed 1): loops 60.8 -> 72.1 %
+(92.1 -> 97.5 %), 30 s drives 36.7 -> 56.9 % (69.3 -> 92.7 %), SLAM 15.6 -> 69.7 % (46.9 -> 100 %). ("After" includes
+the A_N restart below, which moves a few trees by a few mm; the SLAM before/after trees counts differ by one where it
+turned a refused tree into an ok one, or the reverse.) A Gaussian gives
+68.3 % / 95.4 % / 0.674.
+
+What sigma still does not see: a **bias** that no per-tree observable reveals. On maple (rough bark: 3.5-6 mm relief
+against 0.8 mm for fir) the fit sits 0.55-0.64 cm under the tape on full loops, and on one-sided 30 s drives every
+site sits -0.4 to -0.9 cm (-4 to -5 % of the DBH) under it; it is not the DTM (within +0.2 to +0.8 cm of the truth
+at the stems on those drives). A mean error is not a standard deviation: those rows stay under 68 % (43-53 %) even
+though 2 sigma covers about 90 %. An angular-bin estimate of the bark relief from the residuals did not separate maple
+from fir under the simulator's 2 cm range noise, so it is not in the model. The regression test
+(`tests/test_dbh_sigma.py`, a 20 s young drive, seed 3) asserts 55-85 % within 1 sigma and >= 93 % within 2 sigma:
+71 % / 98 % today, 60 % / 90 % with the old sigma.
+
+## Cylinder fits against the Cramer-Rao bound (issue 3's 90-360 degree check)
+
+`tests/test_dbh_fit.py::test_cylinder_fits_reach_the_cramer_rao_bound` computes the bound for the exact geometry (radius
+0.15 m, 500 points uniform over the arc and over 0.6 m of height, Gaussian noise 5 mm; the five-parameter model of
+C_NLS, residual derivatives (z cos, z sin, cos, sin, 1); Fisher information n / sigma^2 E[J J^T]) and asserts, on 150
+cylinders tilted 0-15 degrees per arc, that C_NLS from the A_LLS and from the A_N axis is within 0.85-1.2x of it,
+|bias| < 1 mm, < 2 mm RMS where the bound is under 2 mm, and that the fit's own standard error covers about 68 %
+(A_N at 90 degrees: at most 3 % of the fits more than 5 bounds off or refused, left out of the RMS). The bound is above 2 mm on 90 and
+120 degree arcs (4.60 and 2.49 mm): no unbiased fit can hold one such fit to 2 mm there, so issue 3's "under 2 mm"
+is met (in RMS) on 180-360 degree arcs only, and on 90-120 degree arcs by efficiency. From
+`nice -n 10 .venv/bin/python bench/dbh_crb.py` (200 trials per arc, seed 1; A_N with the A_LLS restart of `fit_slices`):
+
+| arc (deg) | CRB of the diameter (mm) | method | RMS error (mm) | RMS / CRB | bias (mm) | fits > 5 CRB off |
+|---|---|---|---|---|---|---|
+| 90 | 4.60 | A_LLS + C_NLS | 5.01 | 1.09 | +0.38 | 0 of 200 |
+| 90 | 4.60 | A_N + C_NLS | 5.28 | 1.15 | +0.68 | 4 of 200 |
+| 120 | 2.49 | A_LLS + C_NLS | 2.48 | 1.00 | +0.15 | 0 of 200 |
+| 120 | 2.49 | A_N + C_NLS | 2.51 | 1.01 | +0.19 | 0 of 200 |
+| 180 | 1.03 | A_LLS + C_NLS | 1.06 | 1.03 | +0.25 | 0 of 200 |
+| 180 | 1.03 | A_N + C_NLS | 1.06 | 1.04 | +0.24 | 0 of 200 |
+| 270 | 0.51 | A_LLS + C_NLS | 0.51 | 1.01 | +0.15 | 0 of 200 |
+| 270 | 0.51 | A_N + C_NLS | 0.52 | 1.03 | +0.14 | 0 of 200 |
+| 360 | 0.45 | A_LLS + C_NLS | 0.47 | 1.05 | +0.17 | 0 of 200 |
+| 360 | 0.45 | A_N + C_NLS | 0.47 | 1.05 | +0.16 | 0 of 200 |
+
+A_N + C_NLS (the default) starts from a vertical axis: on a 0.6 m tall, 7-15 degree tilted cylinder seen over 90-120
+degrees the vertical projection smears the arc by up to 15 cm, RANSAC keeps a band and the fit converges to a thin wrong
+cylinder (about -18 cm). Without a restart that happened in 18 and 6 of 200 fits on 90 and 120 degree arcs. `fit_slices`
+now passes `restart_from_normals`: a fit that keeps fewer than half of its set's points (`dbh.fit.RETRY_SHARE`) is refitted
+from the A_LLS axis (normals computed for those sets only) and the cylinder with clearly more inliers is kept: 4 and 0 of
+200 (0.5 rather than 0.6 keeps the cost within noise: 6.81 s against 6.58 s for the 240 truth-pose trees, load 6).
+Trunk detection (`dbh/segment.py`) does not use the restart. The 12 cm sub-slices of the default (n_cyls 5, h 60 cm)
+smear a 6-degree lean by 1.3 cm only; on the simulated maps the restart moved RMSE and bias by at most 0.03 cm per
+site (`bench/dbh_sigma.py`, with and without it).
 """
 
 
-def site_slices(site: str, config: DbhConfig) -> tuple[TreeSlices, dict]:
-    """The cached 0.60 m slices of a site's scored trees, and their truth."""
-    path = CACHE / f"dbh_slices_{site}.npz"
+def truth_boxes(trees: np.ndarray) -> list[TreeBox]:
+    """The paper's manual boxes from the truth: the stem at breast height +/- its radius + BOX_MARGIN_M, 1 m below to 4 m above its ground."""
+    return [TreeBox(int(t["tree_id"]), t["x_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M, t["y_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M,
+                    t["z_ground"] - 1.0, t["x_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M, t["y_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M,
+                    t["z_ground"] + 4.0) for t in trees]
+
+
+def site_slices(site: str, config: DbhConfig, seed: int = 1) -> tuple[TreeSlices, dict]:
+    """The cached 0.60 m slices of a site's scored trees, and their truth (the simulation of ``seed``)."""
+    path = CACHE / (f"dbh_slices_{site}.npz" if seed == 1 else f"dbh_slices_{site}_seed{seed}.npz")
     if path.is_file():
         d = np.load(path, allow_pickle=False)
         slices = TreeSlices(d["tree_ids"], d["center_xy"], d["z_ground"], d["breast_z"], d["points"], d["tree_index"],
                             float(d["thickness"]), [""] * len(d["tree_ids"]), [""] * len(d["tree_ids"]))
         truth = {k[6:]: d[k] for k in d.files if k.startswith("truth_")}
         return slices, truth
-    m = load_site(site)
+    m = load_site(site, seed=seed)
     trees = m.trees
     distance = min_observation_distance(np.column_stack([trees["x_bh"], trees["y_bh"]]), m.trajectory)
     scored = (distance <= MAX_DISTANCE_M) & (trees["dbh_m"] >= MIN_DBH_M)
@@ -120,10 +219,7 @@ def site_slices(site: str, config: DbhConfig) -> tuple[TreeSlices, dict]:
         pick = np.sort(rng.choice(len(trees), MAX_TREES_PER_SITE, replace=False))
         trees, distance = trees[pick], distance[pick]
     ground = build_dtm(m.points, config.ground)
-    boxes = [TreeBox(int(t["tree_id"]), t["x_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M, t["y_bh"] - t["dbh_m"] / 2 - BOX_MARGIN_M,
-                     t["z_ground"] - 1.0, t["x_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M, t["y_bh"] + t["dbh_m"] / 2 + BOX_MARGIN_M,
-                     t["z_ground"] + 4.0) for t in trees]
-    slices = select_slices(m.points, boxes, ground, config, thickness_m=max(H_VALUES))
+    slices = select_slices(m.points, truth_boxes(trees), ground, config, thickness_m=max(H_VALUES))
     # thin every slice to a mobile-lidar density (the grid refits it ~1000 times)
     order = rng.permutation(len(slices.points))
     rank = np.empty(len(order), np.int64)

@@ -100,7 +100,16 @@ class DbhConfig(StrictModel):
     """Share of the n_cyls sub-slices that must give a plausible cylinder for a DBH (else fit_failed)."""
     model_error_ratio: float = Field(0.3, ge=0.0)
     """Systematic part of dbh_sigma_m as a fraction of the cylinders' RMS residual: a fitted circle runs through
-    the middle of the bark's roughness, a tape around its ridges; calibrated on simulated maps (docs/dbh-methods.md)."""
+    the middle of the bark's roughness, a tape around its ridges; calibrated on the simulated maps of seed 1
+    (bench/dbh_sigma.py, docs/dbh-methods.md)."""
+    out_of_roundness: float = Field(0.0375, ge=0.0, le=0.5)
+    """RMS relative amplitude of a stem's ovality and of its three lobes (each), for the shape part of
+    dbh_sigma_m: a stem seen over part of its circumference is measured rounder or flatter than its mean.
+    Calibrated with model_error_ratio (Gaussian maximum likelihood) on seed 1 of bench/dbh_sigma.py."""
+    surface_noise_m: float = Field(0.015, gt=0.0, le=0.5)
+    """Shell thickness (1.4826 x median |radial residual|) of a well-registered stem in this sensor's maps, metres;
+    a thicker shell counts as map error in dbh_sigma_m. 0.015 m: the simulated HDL-32 (2 cm range noise) on
+    truth-pose maps; lower it for a less noisy scanner (TLS)."""
     max_tilt_deg: float = Field(35.0, gt=0.0, le=90.0)
     """A cylinder whose axis leans more than this from the vertical is rejected (a branch, not a stem), degrees."""
     max_cylinder_spread: float = Field(0.25, gt=0.0)

@@ -38,6 +38,10 @@ CONTINUITY_MIN = 0.66
 
 MEDIAN_EFFICIENCY = np.sqrt(np.pi / 2.0)
 """Standard error of a median of normal samples over that of their mean (1.2533)."""
+ONE_SIGMA_QUANTILE = 0.841345
+"""The normal distribution's cumulative probability at +1 sigma."""
+MAP_ERROR_RATIO = 1.0
+"""Diameter error per metre of shell thickness beyond the sensor's (a surface displaced by delta moves the fit by ~delta)."""
 
 
 @dataclass(frozen=True)
@@ -176,17 +180,31 @@ def select_slices(
 
 
 def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str, rms: np.ndarray | None = None,
-          model_error_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """DBH (T,) and its standard error (T,) from sub-slice diameters (T, C).
+          model_error_ratio: float = 0.0, shell: np.ndarray | None = None, surface_noise_m: float | None = None,
+          roundness: np.ndarray | None = None, out_of_roundness: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """DBH (T,) and its standard error (T,) from sub-slice diameters (T, C), metres.
 
-    The standard error combines the spread of the sub-slice diameters (their
-    standard deviation over sqrt(k), times 1.2533 for a median) with the fits'
-    own standard errors (root mean square over sqrt(k), same factor): the
-    first sees taper, bark and occlusion differences between sub-slices, the
-    second the noise inside each fit, and the only one available when k = 1.
-    A systematic term that voting does not average away is added:
-    ``model_error_ratio`` x the median RMS residual (a least-squares circle
-    runs through the middle of the bark's roughness, a tape around its ridges).
+    ``sigma^2 = stat^2 + model^2 + shape^2 + map^2``, four independent error sources:
+
+    * ``stat = f sqrt((t_{k-1}^2 s_d^2 + s_fit^2) / k)``: the statistical error of the vote over the
+      k sub-slices that gave a cylinder. ``s_d`` is the standard deviation of their diameters (taper,
+      bark pits, occlusion and noise that differ between heights), ``s_fit`` the RMS of each fit's own
+      standard error (``s^2 (J^T J)^-1``, the only term when k = 1; it already grows on a short arc,
+      whose radius is poorly determined). ``t_{k-1}`` is Student's t quantile at 84.13 % with k - 1
+      degrees of freedom (1.84 for k = 2, 1.14 for k = 5): s_d is itself estimated from k values.
+      ``f`` = 1.2533 for V_median (a median's standard error over a mean's), 1 for V_mean.
+    * ``model = model_error_ratio x the median RMS residual``: the error of a least-squares cylinder
+      against the tape, which voting does not average away because it is the same at every height
+      (a tape rides on the bark's ridges, a fit runs through them).
+    * ``shape = out_of_roundness x DBH x the median roundness sensitivity``
+      (``dbh.fit.roundness_sensitivity``): an oval or lobed stem seen over part of its
+      circumference looks rounder or flatter than its mean; the same at every height, so voting
+      does not average it either. Zero for a stem seen all around, 1.3 x out_of_roundness x DBH
+      on a 180-degree arc, 4.1 x on a 90-degree arc.
+    * ``map = sqrt(max(shell^2 - surface_noise_m^2, 0))`` (``MAP_ERROR_RATIO`` = 1): the shell
+      thickness (median over sub-slices of ``dbh.fit.shell_thickness``, a robust residual scale)
+      beyond what the sensor gives a well-registered stem is evidence of map error (a smeared or
+      doubled stem); a surface displaced by delta moves the fitted diameter by about as much.
     """
     d = np.where(ok, diameters, np.nan)
     s = np.where(ok, sigmas, np.nan)
@@ -198,13 +216,28 @@ def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str
         dbh = np.nanmedian(d, axis=1) if voting == "V_median" else np.nanmean(d, axis=1)
         factor = MEDIAN_EFFICIENCY if voting == "V_median" else 1.0
         spread = np.where(k >= 2, np.nanstd(d, axis=1, ddof=1), 0.0)
-        spread = np.nan_to_num(spread)
+        spread = np.nan_to_num(spread) * student_t_1sigma(k - 1)
         formal = np.sqrt(np.nanmean(s * s, axis=1))
         sigma = factor * np.sqrt((spread**2 + formal**2) / np.maximum(k, 1))
         if rms is not None and model_error_ratio > 0:
             systematic = model_error_ratio * np.nanmedian(np.where(ok, rms, np.nan), axis=1)
             sigma = np.sqrt(sigma**2 + np.nan_to_num(systematic) ** 2)
+        if roundness is not None and out_of_roundness > 0:
+            shape = out_of_roundness * dbh * np.nanmedian(np.where(ok, roundness, np.nan), axis=1)
+            sigma = np.sqrt(sigma**2 + np.nan_to_num(shape) ** 2)
+        if shell is not None and surface_noise_m is not None:
+            thick = np.nanmedian(np.where(ok, shell, np.nan), axis=1)
+            excess = np.sqrt(np.maximum(np.nan_to_num(thick) ** 2 - surface_noise_m**2, 0.0))
+            sigma = np.sqrt(sigma**2 + (MAP_ERROR_RATIO * excess) ** 2)
     return np.where(k > 0, dbh, np.nan), np.where(k > 0, sigma, np.nan)
+
+
+def student_t_1sigma(dof: np.ndarray) -> np.ndarray:
+    """Student's t quantile at 84.13 % (the one-sigma point of a normal) for ``dof`` degrees of freedom; 1 where dof < 1."""
+    from scipy.stats import t
+
+    dof = np.asarray(dof)
+    return np.where(dof >= 1, t.ppf(ONE_SIGMA_QUANTILE, np.maximum(dof, 1)), 1.0)
 
 
 def fit_slices(
@@ -248,6 +281,8 @@ def fit_slices(
     rms = np.full(G, np.nan)
     axes = np.full((G, 3), np.nan)
     centers = np.full((G, 3), np.nan)
+    shell = np.full(G, np.nan)
+    roundness = np.full(G, np.nan)
     ok = np.zeros(G, bool)
     failed_chunk = np.zeros(G, bool)
     rng = np.random.default_rng(config.seed)
@@ -295,11 +330,14 @@ def fit_slices(
                 max_radius=config.max_dbh_m / 2.0,
                 rng=rng,
                 score_mask=score_mask,
+                restart_from_normals=True,
             )
             too_tilted = fit.ok & (fit.axis[:, 2] < np.cos(np.radians(config.max_tilt_deg)))
             if too_tilted.any():
                 fit = replace(fit, ok=fit.ok & ~too_tilted)
             _store(fit, chunk, diameters, sigmas, rms, axes, centers, ok)
+            shell[chunk] = fit.shell
+            roundness[chunk] = fit.roundness
         except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:  # one bad batch must not stop the run
             log.warning("a batch of %d sub-slices failed (%s); its trees are marked fit_failed", len(chunk), exc)
             failed_chunk[chunk] = True
@@ -311,7 +349,8 @@ def fit_slices(
     d2 = diameters.reshape(T, C)
     s2 = sigmas.reshape(T, C)
     ok2 = ok.reshape(T, C)
-    dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting, rms.reshape(T, C), config.model_error_ratio)
+    dbh, dbh_sigma = _vote(d2, s2, ok2, config.voting, rms.reshape(T, C), config.model_error_ratio,
+                           shell.reshape(T, C), config.surface_noise_m, roundness.reshape(T, C), config.out_of_roundness)
     need = max(1, int(np.ceil(config.min_cylinder_share * C - 1e-9)))
     results = []
     for t in range(T):

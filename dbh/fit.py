@@ -21,12 +21,18 @@ Units: metres.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 CIRCLE_METHODS = ("hyper", "pratt", "taubin")
+
+RETRY_SHARE = 0.5
+"""An A_N cylinder whose inliers are fewer than this share of its set's points is refitted from the A_LLS axis."""
+RETRY_NORMALS_Q = 20
+"""Neighbours of the normals that the A_LLS restart computes when none were given."""
 
 MAX_INTERIOR_SHARE = 0.25
 """A fitted cylinder is rejected when the points well inside it exceed this share of its inliers."""
@@ -391,7 +397,9 @@ class CylinderBatch:
     ``axis (B, 3)`` unit, z >= 0; ``center (B, 3)`` a point on the axis at the
     set's mean height along it; ``radius (B,)``; ``rms (B,)`` RMS residual;
     ``radius_sigma (B,)`` the radius' standard error; ``n_used (B,)`` points
-    used (RANSAC inliers); ``ok (B,)``. Metres.
+    used (RANSAC inliers); ``ok (B,)``; ``shell (B,)`` the shell thickness
+    (``shell_thickness``); ``roundness (B,)`` the radius' sensitivity to
+    out-of-roundness (``roundness_sensitivity``, per unit relative amplitude). Metres.
     """
 
     axis: np.ndarray
@@ -403,6 +411,8 @@ class CylinderBatch:
     ok: np.ndarray
     covariance: np.ndarray | None = None
     inliers: np.ndarray | None = None
+    shell: np.ndarray | None = None
+    roundness: np.ndarray | None = None
 
     def position_covariance(self, along: np.ndarray | float = 0.0) -> np.ndarray:
         """Covariance (B, 3, 3) of the axis point ``along`` metres from ``center`` along the axis.
@@ -539,6 +549,49 @@ def fit_cylinders_nls(
     return a, c, np.abs(r), rms, radius_sigma, covariance
 
 
+def shell_thickness(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
+                    window: float) -> np.ndarray:
+    """Shell thickness (B,) of padded sets around fitted cylinders: 1.4826 x the median |radial residual|, metres.
+
+    Taken over every point within ``window`` of the surface, not only RANSAC's inliers (whose
+    residuals eps truncates), so a smeared or doubled stem shows a thicker shell than a sharp
+    one. NaN for a set with no point in the window.
+    """
+    axis = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
+    w = points - np.nan_to_num(center)[:, None, :]
+    wa = np.einsum("bmi,bi->bm", w, axis)
+    d = np.abs(np.sqrt(np.maximum((w * w).sum(-1) - wa * wa, 0.0)) - np.nan_to_num(radius)[:, None])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return 1.4826 * np.nanmedian(np.where(mask & (d < window), d, np.nan), axis=1)
+
+
+def roundness_sensitivity(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray,
+                          harmonics: tuple[int, ...] = (2, 3)) -> np.ndarray:
+    """How much a stem's out-of-roundness moves each fitted radius (B,), per unit relative amplitude.
+
+    A stem ``rho(theta) = r (1 + e cos(n (theta - phi)))`` (ovality n = 2, three lobes n = 3) seen at
+    the angles ``theta_i`` of the masked points: to first order the fitted radius moves by
+    ``r e c_n(phi)``, ``c_n`` the constant term of the least-squares regression of
+    ``cos(n (theta - phi))`` on ``(1, cos theta, sin theta)`` over those angles (what a circle fit
+    cannot tell apart from a shift of the centre and the radius). Returns
+    ``sqrt(sum_n E_phi c_n^2)`` for a random phase: 0 for points all around the stem (the
+    harmonics are orthogonal to the circle there), 1.3 on a 180-degree arc, 4.1 on a 90-degree arc
+    (n = 2 alone: 1.0 and 1.8). A tape measures the
+    mean radius whatever the shape, so this is an error of the fit.
+    """
+    axis = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
+    e1, e2 = orthonormal_frames(axis)
+    w = points - np.nan_to_num(center)[:, None, :]
+    theta = np.arctan2(np.einsum("bmi,bi->bm", w, e2), np.einsum("bmi,bi->bm", w, e1))
+    m = mask.astype(float)
+    X = np.stack([m, np.cos(theta) * m, np.sin(theta) * m], axis=-1)
+    Y = np.stack([f(n * theta) * m for n in harmonics for f in (np.cos, np.sin)], axis=-1)
+    coef = _safe_inverse(np.einsum("bmi,bmj->bij", X, X) + 1e-9 * np.eye(3)) @ np.einsum("bmi,bmj->bij", X, Y)
+    # E_phi (a cos(n phi) + b sin(n phi))^2 = (a^2 + b^2) / 2 for the constant terms a, b of cos and sin
+    return np.sqrt(0.5 * (coef[:, 0, :] ** 2).sum(axis=1))
+
+
 def fit_cylinder_batch(
     points: np.ndarray,
     mask: np.ndarray,
@@ -555,6 +608,7 @@ def fit_cylinder_batch(
     max_radius: float = 1.0,
     rng: np.random.Generator | None = None,
     score_mask: np.ndarray | None = None,
+    restart_from_normals: bool = False,
 ) -> CylinderBatch:
     """The paper's per-slice pipeline on B padded sub-slices ``points (B, M, 3)``.
 
@@ -563,7 +617,12 @@ def fit_cylinder_batch(
     inliers, then optional C_NLS / C_NLSN refinement on the inliers starting
     from that circle. A set with fewer than ``min_points`` points or inliers,
     or a radius above ``max_radius``, is not ``ok``. ``score_mask`` restricts
-    RANSAC's hypotheses and scoring (see ``ransac_circles``).
+    RANSAC's hypotheses and scoring (see ``ransac_circles``). With
+    ``restart_from_normals``, an A_N cylinder fit whose inliers are fewer than
+    ``RETRY_SHARE`` of its set is refitted from the A_LLS axis (normals computed
+    for those sets when none are given), and the cylinder with clearly more
+    inliers is kept: a vertical first guess on a tall, tilted set seen over a
+    short arc otherwise converges to a thin wrong cylinder through a band.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     B = len(points)
@@ -646,8 +705,10 @@ def fit_cylinder_batch(
     with np.errstate(invalid="ignore"):
         interior = ((axial < (radius - np.maximum(2.0 * eps, 0.25 * radius))[:, None]) & mask).sum(axis=1)
     ok = ok & (interior <= MAX_INTERIOR_SHARE * np.maximum(n_used, 1))
+    shell = shell_thickness(points, mask, axis, center3, radius, 3.0 * eps)
+    roundness = roundness_sensitivity(points, inliers, axis, center3)
     nan = np.nan
-    return CylinderBatch(
+    result = CylinderBatch(
         axis=np.where(ok[:, None], axis, nan),
         center=np.where(ok[:, None], center3, nan),
         radius=np.where(ok, radius, nan),
@@ -657,4 +718,34 @@ def fit_cylinder_batch(
         ok=ok,
         covariance=np.where(ok[:, None, None], covariance, nan),
         inliers=inliers & ok[:, None],
+        shell=np.where(ok, shell, nan),
+        roundness=np.where(ok, roundness, nan),
     )
+    # a vertical first guess on a tall, tilted, short-arc set can converge to a thin wrong cylinder that keeps
+    # only a band of the points: restart those from the A_LLS axis and keep whichever cylinder explains more points
+    retry = restart_from_normals & (axis_method == "A_N") & (cylinder_method != "none") & (n_points >= min_points) \
+        & (n_used < RETRY_SHARE * n_points)
+    if np.any(retry):
+        idx = np.nonzero(retry)[0]
+        if normals is None:
+            local_pts = np.where(mask[idx, :, None], points[idx], 0.0)
+            separated = local_pts + (np.arange(len(idx)) * 1.0e4)[:, None, None] * np.array([1.0, 0.0, 0.0])
+            rows = mask[idx]
+            sub_normals = np.zeros_like(local_pts)
+            sub_normals[rows] = estimate_normals(separated[rows], RETRY_NORMALS_Q)
+        else:
+            sub_normals = normals[idx]
+        second = fit_cylinder_batch(points[idx], mask[idx], sub_normals, axis_method="A_LLS", cylinder_method=cylinder_method,
+                                    circle_method=circle_method, eps=eps, ransac_iterations=ransac_iterations,
+                                    nls_iterations=nls_iterations, normals_weight=normals_weight, min_points=min_points,
+                                    max_radius=max_radius, rng=rng, score_mask=None if score_mask is None else score_mask[idx])
+        better = second.ok & (~ok[idx] | (second.n_used > 1.05 * n_used[idx] + 2))
+        if np.any(better):
+            take = idx[better]
+            fields = {}
+            for name in ("axis", "center", "radius", "rms", "radius_sigma", "n_used", "ok", "covariance", "inliers", "shell", "roundness"):
+                merged = getattr(result, name).copy()
+                merged[take] = getattr(second, name)[better]
+                fields[name] = merged
+            result = CylinderBatch(**fields)
+    return result

@@ -63,7 +63,8 @@ def test_dtm_ignores_a_hedge_of_shrubs_and_low_noise(rng):
 
 def test_default_method_recovers_dbh_and_an_honest_sigma(forest):
     points, trees, ground = forest
-    results = estimate_trees(points, boxes_for(trees, slope=0.3), ground)
+    # the synthetic stems are exact (tapered) cylinders: no out-of-roundness for the shape term to cover
+    results = estimate_trees(points, boxes_for(trees, slope=0.3), ground, DbhConfig(out_of_roundness=0.0))
     assert [r.tree_id for r in results] == [t.tree_id for t in trees]
     assert all(r.status == "ok" for r in results)
     errors = np.array([r.dbh_m - t.dbh_m for r, t in zip(results, trees)])

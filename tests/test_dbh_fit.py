@@ -138,21 +138,61 @@ def test_cylinder_fits_recover_tilted_cylinders_within_2mm(rng, axis, cylinder):
     assert np.sqrt(np.mean(np.square(errors))) < 0.001
 
 
-@pytest.mark.parametrize("arc", [90, 120])
-def test_cylinder_fits_on_short_arcs_are_unbiased_and_within_their_own_sigma(rng, arc):
-    """On 90-120 degree arcs the Cramer-Rao bound of the diameter is 2.5-4.7 mm for 500 points at 5 mm,
-    so one fit cannot be held to 2 mm: the mean over 20 stems must be (A_LLS + C_NLS), and each error
-    must stay within 4 of the fit's own standard errors."""
-    errors, sigmas = [], []
-    for _ in range(20):
-        points, _ = make_cylinder(rng, 0.15, arc, rng.uniform(0, 15))
-        fit = fit_one(points, rng, "A_LLS", "C_NLS")
-        errors.append(2 * fit.radius[0] - 0.30)
-        sigmas.append(2 * fit.radius_sigma[0])
-    errors, sigmas = np.array(errors), np.array(sigmas)
-    assert abs(errors.mean()) < 0.002
-    assert np.all(np.abs(errors) < 4 * sigmas)
-    assert 0.5 < np.mean(np.abs(errors) < sigmas) <= 1.0
+def cramer_rao_diameter(radius, arc_deg, n, sigma, height=0.6, grid=4096):
+    """Cramer-Rao bound (1 sigma) of the diameter of a cylinder fitted to ``n`` points, metres.
+
+    The points are uniform over an arc of ``arc_deg`` and over ``height`` along the axis, with
+    Gaussian radial noise ``sigma``; the model has the fit's five parameters (axis tilt u, v, axis
+    point s, t, radius r), whose residual derivatives at a point (theta, z) are
+    ``(z cos, z sin, cos, sin, 1)`` (signs aside). Fisher information F = n / sigma^2 E[J J^T] with
+    the expectation over theta by the midpoint rule and over z exactly (E z = 0, E z^2 = h^2 / 12);
+    bound = 2 sqrt((F^-1)_rr). Tangential noise has no first-order effect on the residual.
+    """
+    theta = (np.arange(grid) + 0.5) / grid * np.radians(arc_deg)
+    c, s = np.cos(theta), np.sin(theta)
+    circle = np.stack([c, s, np.ones_like(c)])
+    info = np.zeros((5, 5))
+    info[:2, :2] = height**2 / 12.0 * (np.stack([c, s]) @ np.stack([c, s]).T) / grid
+    info[2:, 2:] = circle @ circle.T / grid
+    info *= n / sigma**2
+    return 2.0 * np.sqrt(np.linalg.inv(info)[4, 4])
+
+
+CRB_MM = {90: 4.60, 120: 2.49, 180: 1.03, 270: 0.51, 360: 0.45}
+"""The bound of ``cramer_rao_diameter(0.15, arc, 500, 0.005)``, mm (docs/dbh-methods.md)."""
+
+
+@pytest.mark.parametrize("arc", sorted(CRB_MM))
+@pytest.mark.parametrize("axis", ["A_LLS", "A_N"])
+def test_cylinder_fits_reach_the_cramer_rao_bound(rng, axis, arc):
+    """C_NLS from either axis on 150 cylinders (r 15 cm, 500 points, sigma 5 mm, tilt 0-15 deg) per arc.
+
+    The diameter's Cramer-Rao bound is 4.60 / 2.49 / 1.03 / 0.51 / 0.45 mm on 90 / 120 / 180 / 270 /
+    360 degree arcs: no unbiased fit can hold a 90-120 degree arc to 2 mm (1 sigma). Ours is
+    efficient (RMS error within 0.85-1.2x the bound), unbiased (|mean| < 1 mm, 2.6 standard errors
+    of the mean at 90 degrees), under 2 mm RMS wherever the bound is under 2 mm, and its own standard
+    error is honest (about 68 % of the errors within it). A_N starts vertical and needs the A_LLS
+    restart (``restart_from_normals``) on tall tilted short arcs; at 90 degrees up to 3 % of its
+    fits may still land in a wrong minimum (more than 5 bounds off) or be refused, which the RMS leaves out.
+    """
+    bound = cramer_rao_diameter(0.15, arc, 500, 0.005)
+    assert 1000 * bound == pytest.approx(CRB_MM[arc], abs=0.01)
+    trials = 150
+    clouds = [make_cylinder(rng, 0.15, arc, rng.uniform(0, 15))[0] for _ in range(trials)]
+    points = np.stack(clouds)
+    normals = np.stack([estimate_normals(p, 20) for p in clouds]) if axis == "A_LLS" else None
+    fit = fit_cylinder_batch(points, np.ones(points.shape[:2], bool), normals, axis_method=axis,
+                             cylinder_method="C_NLS", nls_iterations=20, rng=rng, restart_from_normals=True)
+    errors = 2 * fit.radius - 0.30
+    wild = ~(np.abs(errors) <= 5 * bound)  # a wrong minimum, or a fit refused as implausible (NaN)
+    assert wild.mean() <= (0.03 if (axis == "A_N" and arc == 90) else 0.0)
+    errors, sigmas = errors[~wild], 2 * fit.radius_sigma[~wild]
+    rms = np.sqrt(np.mean(errors**2))
+    assert 0.85 * bound < rms < 1.2 * bound, (arc, rms, bound)
+    assert abs(errors.mean()) < 0.001
+    if bound < 0.002:
+        assert rms < 0.002
+    assert 0.58 < np.mean(np.abs(errors) < sigmas) < 0.78
 
 
 def test_a_lls_axis_recovers_the_tilt_that_a_n_ignores(rng):
