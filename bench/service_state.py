@@ -1,12 +1,16 @@
 """How long the service's crash-safe writes take (SQLite WAL, synchronous=FULL).
 
 * ``commit_scan``: the trees one scan changed, committed before they are published;
-* ``checkpoint``: a pipeline state blob of a given size.
+* ``checkpoint``: a pipeline state blob of a given size;
+* ``--graph S``: a real graph-mode pipeline on a simulated drive of S seconds,
+  checkpointed every 5 s of driving: ``state()``, the checkpoint (clouds
+  written incrementally) against its peer in the same run (the whole state
+  pickled into one blob), the bytes, and the restore (load + replay) at the end.
 
 The peer, measured in the same run on the same disk, is write-then-rename of
 the whole tree list as one JSON file with fsync (the other crash-safe option).
 
-    nice -n 10 .venv/bin/python bench/service_state.py
+    nice -n 10 .venv/bin/python bench/service_state.py [--graph 40]
 """
 
 from __future__ import annotations
@@ -51,8 +55,62 @@ def _write_then_rename(path: Path, trees: list[dict]) -> None:
         os.close(dir_fd)
 
 
+def graph_checkpoints(seconds: float, every_s: float = 5.0) -> None:
+    """Checkpoint a real graph-mode pipeline every ``every_s`` of a simulated drive; restore the last one."""
+    import pickle
+
+    from service.state import ServiceState
+    from sim.run import Simulation, make_config
+    from slam.pipeline import Pipeline
+
+    config = make_config(site="mature", trajectory="loop", speed_m_s=1.0, duration_s=seconds)
+    config = config.model_copy(update={"slam": config.slam.model_copy(update={"mode": "graph"})})
+    simulation = Simulation(config)
+    anchor = simulation.truth_trajectory()
+    pipeline = Pipeline(config, anchor=anchor)
+    print(f"graph mode, mature loop, {seconds:.0f} s at 1 m/s, a checkpoint every {every_s:.0f} s of driving")
+    print("  drive_s  state_ms  checkpoint_ms  written_MB  peer_full_pickle_ms  peer_MB  state_total_MB  clouds")
+    with tempfile.TemporaryDirectory() as tmp:
+        state = ServiceState(Path(tmp) / "state")
+        peer = ServiceState(Path(tmp) / "peer")
+        next_at = None
+        last_t = 0.0
+        for kind, t, msg in simulation.events():
+            pipeline.handle(kind, t, msg)
+            next_at = t + every_s if next_at is None else next_at
+            last_t = t
+            if kind == "scan" and t >= next_at:
+                next_at += every_s
+                t0 = time.perf_counter()
+                snapshot = pipeline.state()
+                t1 = time.perf_counter()
+                seconds_cp = state.checkpoint(snapshot, stamp=t, meta={"seq": 0})
+                written = state.load().meta["checkpoint_bytes"]
+                seconds_peer = peer.checkpoint({"state": snapshot}, stamp=t, meta={"seq": 0})
+                peer_bytes = peer.load().meta["checkpoint_bytes"]
+                total = len(pickle.dumps(snapshot, protocol=pickle.HIGHEST_PROTOCOL))
+                print(f"  {t - anchor[0][0]:7.1f}  {1e3 * (t1 - t0):8.1f}  {1e3 * seconds_cp:13.1f}  {written / 1e6:10.2f}  "
+                      f"{1e3 * seconds_peer:19.1f}  {peer_bytes / 1e6:7.2f}  {total / 1e6:14.2f}  {len(snapshot.clouds):6d}")
+        t0 = time.perf_counter()
+        stored = state.load()
+        t1 = time.perf_counter()
+        resumed = Pipeline(config, anchor=anchor)
+        resumed.restore(stored.pipeline_state)
+        t2 = time.perf_counter()
+        n_kf = resumed.stats().get("keyframes", 0)
+        print(f"  restore of the last checkpoint: load {1e3 * (t1 - t0):.1f} ms, Pipeline.restore (graph replay of {n_kf} keyframes) "
+              f"{1e3 * (t2 - t1):.1f} ms; the run's own ISAM2 updates summed {1e3 * sum(pipeline.backend.update_seconds):.1f} ms; "
+              f"drive ended at {last_t - anchor[0][0]:.1f} s")
+        state.close()
+        peer.close()
+
+
 def main() -> int:
     from service.state import ServiceState
+
+    if "--graph" in sys.argv:
+        graph_checkpoints(float(sys.argv[sys.argv.index("--graph") + 1]))
+        return 0
 
     repeats = 100
     with tempfile.TemporaryDirectory() as tmp:

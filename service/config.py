@@ -40,6 +40,13 @@ class InputConfig(StrictModel):
     ``<domain>/<topic>/<pkg>::msg::dds_::<Type>_/<type hash>`` (the hash is matched by ``**``)."""
     ros_domain_id: int = Field(0, ge=0, le=232)
     """ROS_DOMAIN_ID, the first chunk of rmw_zenoh key expressions."""
+    ros_liveliness: bool = True
+    """With ``key_style: rmw_zenoh``: declare rmw_zenoh liveliness tokens (a node and its three
+    subscriptions, ``service.rmw_zenoh``) so ``ros2 node list`` / ``ros2 topic info`` see the service."""
+    ros_node_name: str = Field("treeslam", pattern=r"^[A-Za-z][A-Za-z0-9_]*$")
+    """The ROS node name those tokens announce."""
+    ros_namespace: str = Field("/", pattern=r"^/([A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*)?$")
+    """The node's ROS namespace (``/`` or ``/a/b``)."""
     lidar_key: str | None = None
     """Explicit key expression for PointCloud2 (overrides ``key_style``); None derives it from ``sensors.topics.lidar``."""
     imu_key: str | None = None

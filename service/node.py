@@ -10,6 +10,9 @@ Keys under ``<prefix>`` (default ``treeslam/<vehicle>``):
 * ``<prefix>/trees/<id>``  queryable: the one tree;
 * ``<prefix>/status``      queryable: counters and rates (``docs/schema/status.json``).
 
+With ``key_style: rmw_zenoh`` the node also declares rmw_zenoh's ``@ros2_lv``
+liveliness tokens for itself and its three subscriptions (``service.rmw_zenoh``).
+
 Query handlers only read the current in-memory snapshot: they never touch the
 file system and never run anything. Bad selectors get ``reply_err`` with a
 JSON ``{"error": ...}`` message.
@@ -66,6 +69,14 @@ class ZenohNode:
                 for kind, key in keys.items():
                     self._entities.append(session.declare_subscriber(key, self._input_callback(kind)))
                     log.info("subscribed %s on %s", kind, key)
+            if self.subscribe_inputs and self.service.input.key_style == "rmw_zenoh" and self.service.input.ros_liveliness:
+                from service.rmw_zenoh import liveliness_keys
+
+                for key in liveliness_keys(str(session.zid()), self.service.input, self.core.config.sensors.topics,
+                                           self.service.queues.lidar_ring):
+                    self._entities.append(session.liveliness().declare_token(key))
+                log.info("rmw_zenoh graph: node %s%s and its 3 subscriptions announced", self.service.input.ros_namespace.rstrip("/") + "/",
+                         self.service.input.ros_node_name)
             self._entities.append(session.liveliness().declare_token(f"{self.prefix}/alive"))
         except Exception:
             self.close()

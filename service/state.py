@@ -6,7 +6,10 @@ Two kinds of write:
     always on disk (a ``kill -9`` can lose no published tree);
   * ``checkpoint``: the pipeline's resumable state (``Pipeline.state()``,
     pickled) every ``checkpoint_interval_s``; a crash costs at most the scans
-    since the last checkpoint, which a restart re-maps from then on.
+    since the last checkpoint, which a restart re-maps from then on. Its
+    per-scan clouds (``PipelineState.clouds``, graph mode, append-only) go to
+    their own table, each written once, so a checkpoint's cost follows what is
+    new since the last one rather than the length of the drive.
 
 SQLite with ``synchronous=FULL`` makes each commit atomic and durable: a
 process killed mid-transaction leaves the previous commit intact.
@@ -14,6 +17,7 @@ process killed mid-transaction leaves the previous commit intact.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import sqlite3
@@ -21,6 +25,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from treeslam.errors import ServiceError
 
@@ -56,8 +62,10 @@ class ServiceState:
                 CREATE TABLE IF NOT EXISTS trees (id INTEGER PRIMARY KEY, seq INTEGER NOT NULL, payload TEXT NOT NULL);
                 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
                 CREATE TABLE IF NOT EXISTS pipeline (slot INTEGER PRIMARY KEY CHECK (slot = 0), stamp REAL, state BLOB NOT NULL);
+                CREATE TABLE IF NOT EXISTS clouds (idx INTEGER PRIMARY KEY, stamp REAL NOT NULL, dtype TEXT NOT NULL, data BLOB NOT NULL);
                 """
             )
+            self._cloud_stamps = [row[0] for row in self._db.execute("SELECT stamp FROM clouds ORDER BY idx")]
         except (OSError, sqlite3.Error) as exc:
             raise ServiceError(f"cannot open the state file in {folder}: {exc}") from None
         self._lock = threading.Lock()
@@ -90,17 +98,38 @@ class ServiceState:
         self.last_commit_s = self._transaction(statements)
         return self.last_commit_s
 
+    def _cloud_statements(self, clouds: list) -> tuple[list[tuple[str, tuple | list]], int]:
+        """SQL that brings the clouds table to ``clouds`` ((stamp, (N,3) array) pairs): only the new ones when
+        the stored ones are its prefix (the pipeline appends), else all of them; and how many bytes that writes."""
+        stamps = [float(stamp) for stamp, _ in clouds]
+        n = len(self._cloud_stamps)
+        statements: list[tuple[str, tuple | list]] = []
+        if n > len(stamps) or stamps[:n] != self._cloud_stamps:  # another pipeline (a fresh map): start over
+            statements.append(("DELETE FROM clouds", ()))
+            n = 0
+        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, np.ascontiguousarray(cloud).tobytes()) for i, (_, cloud) in enumerate(clouds[n:], n)]
+        statements.append(("INSERT INTO clouds (idx, stamp, dtype, data) VALUES (?, ?, ?, ?)", rows))
+        return statements, sum(len(row[3]) for row in rows)
+
     def checkpoint(self, pipeline_state: object, stamp: float, meta: dict) -> float:
-        """Store the pipeline's resumable state (pickled) and counters in one transaction; returns seconds."""
+        """Store the pipeline's resumable state (pickled, its clouds incrementally) and counters in one transaction; returns seconds."""
         start = time.perf_counter()
+        statements: list[tuple[str, tuple | list]] = []
+        clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
+        cloud_bytes = 0
+        if isinstance(clouds, list):
+            statements, cloud_bytes = self._cloud_statements(clouds)
+            pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
         blob = pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL)
-        meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob)}
-        self._transaction(
-            [
-                ("INSERT OR REPLACE INTO pipeline (slot, stamp, state) VALUES (0, ?, ?)", (stamp, blob)),
-                ("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()]),
-            ]
-        )
+        meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob) + cloud_bytes,
+                "checkpoint_clouds": None if clouds is None else len(clouds)}
+        statements += [
+            ("INSERT OR REPLACE INTO pipeline (slot, stamp, state) VALUES (0, ?, ?)", (stamp, blob)),
+            ("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()]),
+        ]
+        self._transaction(statements)
+        if clouds is not None:
+            self._cloud_stamps = [float(s) for s, _ in clouds]
         self.last_checkpoint_s = time.perf_counter() - start
         return self.last_checkpoint_s
 
@@ -110,11 +139,19 @@ class ServiceState:
             trees = [json.loads(row[0]) for row in self._db.execute("SELECT payload FROM trees ORDER BY id")]
             meta = {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
             row = self._db.execute("SELECT state FROM pipeline WHERE slot = 0").fetchone()
+            n_clouds = meta.get("checkpoint_clouds")
+            cloud_rows = [] if n_clouds is None else self._db.execute("SELECT stamp, dtype, data FROM clouds WHERE idx < ? ORDER BY idx", (n_clouds,)).fetchall()
         pipeline_state = None
         if row is not None:
             try:
                 pipeline_state = pickle.loads(row[0])
+                if n_clouds is not None:
+                    if len(cloud_rows) != n_clouds:
+                        raise ValueError(f"{len(cloud_rows)} of {n_clouds} clouds stored")
+                    clouds = [(stamp, np.frombuffer(data, np.dtype(dtype)).reshape(-1, 3).copy()) for stamp, dtype, data in cloud_rows]
+                    pipeline_state = dataclasses.replace(pipeline_state, clouds=clouds)
             except Exception:
+                pipeline_state = None
                 meta["pipeline_state_unreadable"] = True
         return StoredState(trees, pipeline_state, meta)
 

@@ -73,7 +73,8 @@ def _publish(stop: threading.Event, port: int, topics, rate: float) -> None:
         session.close()
 
 
-def test_kill_9_then_restart_loses_no_published_tree(tmp_path):
+@pytest.mark.parametrize("mode", ["icp", "graph"])
+def test_kill_9_then_restart_loses_no_published_tree(tmp_path, mode):
     from treeslam.config import load_config
 
     port = free_tcp_port()
@@ -84,7 +85,7 @@ def test_kill_9_then_restart_loses_no_published_tree(tmp_path):
         f"  session: {{mode: peer, listen: ['tcp/127.0.0.1:{port}'], multicast_scouting: false}}\n"
         f"  state: {{dir: '{state_dir}', checkpoint_interval_s: 1.0}}\n"
         "  live_trees_interval_s: 2.0\n"
-        "slam: {mode: icp}\n"  # trees from the DBH library on the map every 2 s (graph mode: landmark updates)
+        f"slam: {{mode: {mode}}}\n"  # icp: trees from the DBH library on the map every 2 s; graph: landmark updates
     )
     config = load_config(config_path)
     prefix = config.service.key_prefix

@@ -1,0 +1,107 @@
+"""Graph mode checkpoints: ``Pipeline.state()`` through the service's SQLite state file and back.
+
+A real simulated drive in graph mode (real GTSAM), checkpointed half way,
+restored into a new pipeline that maps the second half: the same tree ids and
+the same trajectory as the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from service.state import ServiceState
+from sim.run import Simulation, make_config
+from slam.pipeline import Pipeline, StateError
+
+
+@pytest.fixture(scope="module")
+def drive():
+    config = make_config(site="mature", trajectory="loop", speed_m_s=1.0, duration_s=8.0)
+    config = config.model_copy(update={"slam": config.slam.model_copy(update={"mode": "graph"})})
+    simulation = Simulation(config)
+    return config, list(simulation.events()), simulation.truth_trajectory()
+
+
+def _run(config, anchor, events, pipeline=None) -> Pipeline:
+    pipeline = pipeline or Pipeline(config, anchor=anchor)
+    for kind, t, msg in events:
+        pipeline.handle(kind, t, msg)
+    return pipeline
+
+
+def test_graph_mode_resumes_from_a_checkpoint_with_the_same_ids_and_poses(drive, tmp_path):
+    config, events, anchor = drive
+    half = len(events) // 2
+    straight = _run(config, anchor, events)
+    first = _run(config, anchor, events[:half])
+    assert first.stats()["landmarks_confirmed"] >= 3, "the checkpoint should hold confirmed landmarks"
+    state = ServiceState(tmp_path)
+    state.checkpoint(first.state(), stamp=events[half - 1][1], meta={"seq": 0})
+    state.close()
+    stored = ServiceState(tmp_path).load()
+    assert stored.meta["checkpoint_clouds"] == len(first._clouds) > 0
+
+    resumed = Pipeline(config, anchor=anchor)
+    resumed.restore(stored.pipeline_state)
+    assert [t.tree_id for t in resumed.trees()] == [t.tree_id for t in first.trees()]
+    _run(config, anchor, events[half:], resumed)
+
+    expected = {t.tree_id: t for t in straight.trees()}
+    got = {t.tree_id: t for t in resumed.trees()}
+    assert sorted(got) == sorted(expected) and len(expected) >= 5
+    for tree_id, tree in expected.items():
+        assert np.hypot(got[tree_id].x - tree.x, got[tree_id].y - tree.y) < 1e-3
+        assert got[tree_id].dbh_m == pytest.approx(tree.dbh_m, abs=1e-3)
+        assert got[tree_id].n_observations == tree.n_observations
+    stamps_a, poses_a = straight.backend.trajectory()
+    stamps_b, poses_b = resumed.backend.trajectory()
+    np.testing.assert_array_equal(stamps_a, stamps_b)
+    assert np.max(np.abs(poses_a[:, :3, 3] - poses_b[:, :3, 3])) < 1e-3
+    counts = {k: v for k, v in straight.stats().items() if not k.startswith(("time_", "isam2_"))}
+    assert {k: resumed.stats().get(k) for k in counts} == counts
+    assert len(resumed._clouds) == len(straight._clouds)
+    np.testing.assert_allclose(resumed.map_points(), straight.map_points(), atol=1e-3)
+
+
+def test_a_graph_restore_refuses_a_used_back_end_and_a_diverging_replay(drive):
+    config, events, anchor = drive
+    first = _run(config, anchor, events[: len(events) // 4])
+    checkpoint = first.backend.state()
+    with pytest.raises(StateError, match="before it gets any input"):
+        first.backend.restore(checkpoint)
+    tampered = dataclasses.replace(checkpoint, keyframe_poses=checkpoint.keyframe_poses + 0.01)
+    fresh = Pipeline(config, anchor=anchor)
+    with pytest.raises(StateError, match="differs"):
+        fresh.backend.restore(tampered)
+    assert len(fresh.backend.inputs) == 0 and fresh.backend.trajectory()[0].size == 0  # left untouched
+    fresh.backend.restore(checkpoint)
+    np.testing.assert_array_equal(fresh.backend.keyframes()[1], first.backend.keyframes()[1])
+
+
+@dataclasses.dataclass
+class _WithClouds:
+    clouds: list
+    name: str = "pipeline"
+
+
+def test_clouds_are_written_once_and_rewritten_for_another_map(tmp_path):
+    rng = np.random.default_rng(0)
+    clouds = [(float(i), rng.normal(size=(500, 3)).astype(np.float32)) for i in range(4)]
+    state = ServiceState(tmp_path)
+    state.checkpoint(_WithClouds(clouds[:3]), stamp=2.0, meta={})
+    state.checkpoint(_WithClouds(clouds), stamp=3.0, meta={})
+    one_cloud = 500 * 3 * 4
+    assert state.load().meta["checkpoint_bytes"] < 2 * one_cloud  # only the fourth cloud was new
+    loaded = state.load().pipeline_state
+    assert [s for s, _ in loaded.clouds] == [0.0, 1.0, 2.0, 3.0]
+    for (_, a), (_, b) in zip(loaded.clouds, clouds):
+        np.testing.assert_array_equal(a, b)
+    # a fresh map (e.g. a restore that failed) starts its clouds over: the old ones are dropped, not mixed in
+    state.checkpoint(_WithClouds([(10.0, clouds[0][1])]), stamp=10.0, meta={})
+    state.close()
+    again = ServiceState(tmp_path)
+    assert [s for s, _ in again.load().pipeline_state.clouds] == [10.0]
+    again.close()
