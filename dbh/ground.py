@@ -156,15 +156,14 @@ def build_dtm(points: np.ndarray, config: GroundConfig | None = None) -> GroundM
     support = np.bincount(flat_index, minlength=nx * ny).reshape(ny, nx) > 0
     z = points[:, 2]
     grid = None
-    for _ in range(2):
+    for first_pass in (True, False):
         ground, _ = _cell_ground(points, flat_index, nx * ny, z, config.percentile)
         grid = _reject_and_fill(ground.reshape(ny, nx), config)
-        if grid.shape[0] < 2 or grid.shape[1] < 2:
+        if not first_pass or grid.shape[0] < 2 or grid.shape[1] < 2:
             break
         gy, gx = np.gradient(grid, cell)
-        centre = origin + (ij + 0.5) * cell
-        offset = points[:, :2] - centre
-        z = points[:, 2] - gx[ij[:, 1], ij[:, 0]] * offset[:, 0] - gy[ij[:, 1], ij[:, 0]] * offset[:, 1]
+        offset = points[:, :2] - (origin + (ij + 0.5) * cell)
+        z = points[:, 2] - gx.ravel()[flat_index] * offset[:, 0] - gy.ravel()[flat_index] * offset[:, 1]
     return GroundModel(origin=origin, cell_m=cell, heights=grid, support=_dilate(support))
 
 

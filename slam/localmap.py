@@ -44,65 +44,90 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Keep the first point of every voxel (metres); float32 (M,3)."""
     if len(points) == 0:
         return np.zeros((0, 3), np.float32)
-    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
-    return np.ascontiguousarray(points[np.sort(first)], dtype=np.float32)
+    keys = voxel_keys(points, voxel)
+    order = np.argsort(keys)  # unstable (SIMD) sort; the first point of a voxel is its smallest index
+    keys = keys[order]
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    first = np.sort(np.minimum.reduceat(order, starts))
+    return np.ascontiguousarray(points[first], dtype=np.float32)
 
 
 class VoxelMap:
     """Output map: one point per voxel, first come first kept, in spatial tiles.
 
-    Points are grouped into tiles of ``TILE_VOXELS`` voxels a side; each tile keeps its sorted voxel
-    keys and points, and new points are merged into their tile only (when the tile has
-    ``merge_every_points`` pending), so an insertion costs what the tiles it touches hold, not the
-    whole map: the map can grow with the area for hours without insertion slowing down.
+    Points are grouped into tiles of ``2**TILE_SHIFT`` voxels a side; each tile keeps its sorted voxel
+    keys and points. An insertion first drops the points whose voxel the tile already holds or has queued (a binary
+    search, so a revisit adds nothing and costs no merge), then queues the rest; a tile merges its queue
+    once it holds ``max(merge_every_points, tile size)`` points. A merge costs what the tile holds and
+    comes only after as many new points, so the amortised cost per inserted point stays constant as the
+    map grows with the area for hours, and the queue never holds more than the tile (or 20k points).
     """
 
     def __init__(self, voxel: float, merge_every_points: int = 20_000) -> None:
         self.voxel = voxel
         self.merge_every_points = merge_every_points
-        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tile -> (sorted int32 voxel keys inside it, points)
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._pending_count: dict[int, int] = {}
+        self._pending_keys: dict[int, np.ndarray] = {}  # tile -> sorted int32 voxel keys of its queue
 
-    def insert(self, points_world: np.ndarray) -> None:
-        """Add world-frame points (N,3); each voxel keeps the first point it received."""
+    def insert(self, points_world: np.ndarray) -> np.ndarray:
+        """Add world-frame points (N,3); each voxel keeps the first point it received.
+
+        Returns a boolean mask (N,) of the points that were queued: one per voxel the map did not hold yet."""
+        fresh_mask = np.zeros(len(points_world), bool)
         if len(points_world) == 0:
-            return
+            return fresh_mask
         points_world = np.asarray(points_world, np.float32)  # keys from the stored values: no boundary flips later
         idx = np.floor(points_world / self.voxel).astype(np.int64) + _KEY_OFFSET
         keys = _tile_major_keys(np.clip(idx, 0, (1 << _KEY_BITS) - 1))
         order = np.argsort(keys)  # one (SIMD) sort: grouped by tile, then by voxel
         keys = keys[order]
         first = np.r_[True, keys[1:] != keys[:-1]]  # any one point per voxel within a scan
-        keys, points = keys[first], points_world[order[first]]
+        keys, order = keys[first], order[first]
         tiles = keys >> _LOCAL_BITS
-        bounds = np.flatnonzero(np.diff(tiles)) + 1
-        for start, stop in zip(np.r_[0, bounds], np.r_[bounds, len(tiles)]):  # a few dozen tiles per scan
+        local = (keys & ((1 << _LOCAL_BITS) - 1)).astype(np.int32)  # within a tile 24 bits say which voxel
+        bounds = np.flatnonzero(tiles[1:] != tiles[:-1]) + 1
+        for start, stop in zip(np.r_[0, bounds].tolist(), np.r_[bounds, len(tiles)].tolist()):  # a few dozen tiles per scan
             tile = int(tiles[start])
-            self._pending.setdefault(tile, []).append((keys[start:stop], points[start:stop]))
-            self._pending_count[tile] = self._pending_count.get(tile, 0) + stop - start
-            if self._pending_count[tile] >= self.merge_every_points:
+            tile_keys, tile_order = local[start:stop], order[start:stop]
+            held = self._tiles.get(tile)
+            queued = self._pending_keys.get(tile)
+            for known in (None if held is None else held[0], queued):  # voxels held or queued keep their first point
+                if known is not None and len(tile_keys):
+                    pos = np.searchsorted(known, tile_keys)
+                    fresh = known[np.minimum(pos, len(known) - 1)] != tile_keys
+                    tile_keys, tile_order = tile_keys[fresh], tile_order[fresh]
+            if len(tile_keys) == 0:
+                continue
+            fresh_mask[tile_order] = True
+            self._pending_keys[tile] = tile_keys if queued is None else np.insert(queued, np.searchsorted(queued, tile_keys), tile_keys)
+            self._pending.setdefault(tile, []).append((tile_keys, points_world[tile_order]))
+            count = self._pending_count.get(tile, 0) + len(tile_keys)
+            self._pending_count[tile] = count
+            if count >= max(self.merge_every_points, 0 if held is None else len(held[0])):
                 self._merge_tile(tile)
+        return fresh_mask
 
     def _merge_tile(self, tile: int) -> None:
-        """Fold a tile's pending points in: new keys by binary search, then a linear merge of two sorted runs."""
+        """Fold a tile's queued points in (none of their voxels is in the tile yet): a linear insertion into its sorted keys."""
         batches = self._pending.pop(tile, [])
         self._pending_count.pop(tile, None)
+        self._pending_keys.pop(tile, None)
         if not batches:
             return
         if len(batches) == 1:
             new_keys, new_points = batches[0]
-        else:
-            new_keys, first = np.unique(np.concatenate([b[0] for b in batches]), return_index=True)  # earliest batch wins
-            new_points = np.concatenate([b[1] for b in batches])[first]
-        old_keys, old_points = self._tiles.get(tile, (np.zeros(0, np.int64), np.zeros((0, 3), np.float32)))
-        if len(old_keys):
-            pos = np.clip(np.searchsorted(old_keys, new_keys), 0, len(old_keys) - 1)
-            fresh = old_keys[pos] != new_keys
-            new_keys, new_points = new_keys[fresh], new_points[fresh]
-        keys = np.concatenate([old_keys, new_keys])
-        order = np.argsort(keys, kind="stable")  # two sorted runs: timsort merges them in linear time
-        self._tiles[tile] = (keys[order], np.concatenate([old_points, new_points])[order])
+        else:  # the batches hold distinct voxels (each insert skips the queued ones): sort them together
+            new_keys = np.concatenate([b[0] for b in batches])
+            order = np.argsort(new_keys, kind="stable")
+            new_keys, new_points = new_keys[order], np.concatenate([b[1] for b in batches])[order]
+        held = self._tiles.get(tile)
+        if held is None:
+            self._tiles[tile] = (new_keys, new_points)
+            return
+        pos = np.searchsorted(held[0], new_keys)  # both sorted: one linear insertion keeps the tile sorted
+        self._tiles[tile] = (np.insert(held[0], pos, new_keys), np.insert(held[1], pos, new_points, axis=0))
 
     def _merge_all(self) -> None:
         for tile in list(self._pending):

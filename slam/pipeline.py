@@ -103,9 +103,12 @@ class Pipeline:
         self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3])
         self.backend = make_backend(config, self.extrinsics)
         self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
-        self.map = VoxelMap(slam.map_voxel)
         self._keep_clouds = slam.mode != "icp"
-        self._clouds: list[tuple[float, np.ndarray]] = []  # graph mode: per-scan map clouds (base frame) to rebuild from
+        self.map = self._empty_map()
+        self._clouds: list[tuple[float, np.ndarray]] = []
+        """Graph mode: per-scan map clouds (base frame) to rebuild the map from the optimised poses. Each keeps only
+        the points whose voxel ``self.map`` (placed with the poses known then) did not hold yet, so their total
+        follows the mapped area, not the drive time: a revisit or a stop adds next to nothing."""
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -227,7 +230,9 @@ class Pipeline:
                 near = cloud_base[ranges <= slam.map_max_range]
                 if self._keep_clouds:
                     detection_cloud = voxel_downsample(near, slam.map_voxel)
-                    self._clouds.append((stamp, detection_cloud))
+                    fresh = self.map.insert(transform_points(T, detection_cloud.astype(np.float64)))
+                    if fresh.any():
+                        self._clouds.append((stamp, detection_cloud[fresh]))
                 else:
                     self.map.insert(transform_points(T, near.astype(np.float64)))
                 clock = self._lap("map", clock)
@@ -247,6 +252,11 @@ class Pipeline:
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
 
+    def _empty_map(self) -> VoxelMap:
+        """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map that decides
+        which points of a scan are new (placed with the front end's poses)."""
+        return VoxelMap(self.config.slam.map_voxel)
+
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
         self.timings[stage] += now - since
@@ -256,8 +266,9 @@ class Pipeline:
     def state(self) -> PipelineState:
         """A resumable snapshot for the service's crash-safe checkpoints.
 
-        icp mode saves the back end's poses; a graph back end must offer ``state()`` itself
-        (otherwise ``restore`` refuses and the service starts a fresh map).
+        icp mode saves the back end's poses; graph mode ``GraphBackend.state()``, its recorded inputs,
+        which ``restore`` replays (``slam.graph.checkpoint``). A back end without ``state()`` makes
+        ``restore`` refuse (the service then starts a fresh map).
         """
         backend_state = self.backend.state() if hasattr(self.backend, "state") else None
         if backend_state is None and isinstance(self.backend, OdometryBackend):
@@ -292,7 +303,7 @@ class Pipeline:
         self._recent_odom = list(state.recent_odom)
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
-        self.map = VoxelMap(self.config.slam.map_voxel)
+        self.map = self._empty_map()
         self.map.insert(state.map_points)
         self._clouds = list(state.clouds)
         self._trees = list(state.trees)
@@ -316,20 +327,24 @@ class Pipeline:
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
-        (``poses_by_stamp``, else its current trajectory)."""
+        (``poses_by_stamp``, else its current trajectory).
+
+        The graph-mode clouds already hold about one point per ``map_voxel`` (each kept only its new voxels), so
+        the rebuild moves them and joins them without a second thinning: re-voxelising a one-point-per-voxel set
+        after a sub-voxel pose correction would merge about a fifth of its points."""
         if not self._keep_clouds:
             return self.map.points()
-        rebuilt = VoxelMap(self.config.slam.map_voxel)
         if poses_by_stamp is None:  # the back end's current poses
             stamps, poses = self.backend.trajectory()
             poses_by_stamp = {float(s): p for s, p in zip(stamps, poses)}
+        moved = []
         for i, (stamp, cloud) in enumerate(self._clouds):
             T = poses_by_stamp.get(stamp)
             if T is not None:
-                rebuilt.insert(transform_points(T, cloud.astype(np.float64)))
+                moved.append(transform_points(T, cloud.astype(np.float64)).astype(np.float32))
             if on_progress:
                 on_progress(i + 1, len(self._clouds))
-        return rebuilt.points()
+        return np.concatenate(moved) if moved else np.zeros((0, 3), np.float32)
 
     def finish(self, on_progress: ProgressCallback | None = None, complete: bool = True, estimate_trees: bool = True) -> MapResult:
         """Final trajectory, map (rebuilt from the final poses) and the DBH library's trees on it."""

@@ -29,3 +29,19 @@ def test_an_empty_or_tiny_cloud_gives_no_detections():
     detect = make_dbh_detector(config_from_dict({}))
     assert detect(np.zeros((0, 3)), 0.0) == []
     assert detect(np.random.default_rng(0).normal(size=(20, 3)), 0.0) == []
+
+
+def test_band_candidates_hold_every_band_point_of_a_sloped_plot():
+    """The pre-crop handed to ``detect_trunks`` loses no point of the band, and drops most of the cloud."""
+    from dbh.ground import build_dtm
+    from slam.graph.detect import band_candidates
+
+    points, _ = make_forest(n_trees=12, size_m=16.0, seed=4, max_lean_deg=0.0, n_shrubs=5)
+    points = points + np.c_[np.zeros((len(points), 2)), 0.15 * points[:, 0] - 0.05 * points[:, 1]]  # an 8.5 deg slope
+    ground = build_dtm(points[::4])
+    hag = ground.height_above_ground(points)
+    in_band = points[(hag >= 1.0) & (hag <= 2.0)]
+    kept = band_candidates(points, ground, 1.0, 2.0)
+    kept_rows = {tuple(p) for p in kept.tolist()}
+    assert all(tuple(p) in kept_rows for p in in_band.tolist())
+    assert len(in_band) <= len(kept) < 0.3 * len(points)  # measured: 15 %

@@ -1,0 +1,93 @@
+"""The voxel maps: first point per voxel kept, revisits add nothing, queues stay bounded."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam.localmap import VoxelMap, voxel_downsample, voxel_keys
+
+
+def _from_earliest_scan(kept: np.ndarray, scans: list[np.ndarray], voxel: float) -> bool:
+    """True when every kept point is a point of the earliest scan that reached its voxel (within a scan any point may win)."""
+    points = np.concatenate(scans)
+    scan_id = np.repeat(np.arange(len(scans)), [len(s) for s in scans])
+    keys = voxel_keys(points, voxel)
+    order = np.lexsort((scan_id, keys))
+    first_of_key = np.r_[True, keys[order][1:] != keys[order][:-1]]
+    earliest = dict(zip(keys[order][first_of_key].tolist(), scan_id[order][first_of_key].tolist()))
+    allowed = {tuple(p) for p, k, i in zip(points.tolist(), keys.tolist(), scan_id.tolist()) if earliest[k] == i}
+    return all(tuple(p) in allowed for p in kept.tolist())
+
+
+def test_voxel_map_keeps_the_first_point_of_every_voxel_across_inserts_and_merges():
+    rng = np.random.default_rng(3)
+    scans = [rng.uniform(-0.6, 0.6, size=(4000, 3)).astype(np.float32) for _ in range(30)]
+    vm = VoxelMap(0.05, merge_every_points=500)  # small queues: many merges, 8 tiles of 12.8 m meet at the origin
+    for scan in scans:
+        vm.insert(scan)
+    got = vm.points()
+    n_voxels = len(np.unique(voxel_keys(np.concatenate(scans), 0.05)))
+    assert len(got) == len(vm) == n_voxels  # one point per voxel: every voxel reached, none twice
+    assert len(np.unique(voxel_keys(got, 0.05))) == n_voxels
+    assert _from_earliest_scan(got, scans, 0.05)
+
+
+def test_revisiting_the_same_area_adds_nothing_and_queues_stay_bounded():
+    rng = np.random.default_rng(5)
+    scan = rng.uniform(0.0, 5.0, size=(20000, 3)).astype(np.float32)
+    vm = VoxelMap(0.02, merge_every_points=1000)
+    vm.insert(scan)
+    before = vm.points().copy()
+    centres = ((np.floor(before / 0.02) + 0.5) * 0.02).astype(np.float32)  # other points in the same voxels
+    for k in range(20):  # the same place seen again: voxels already held keep their first point
+        vm.insert(centres if k % 2 else scan[rng.permutation(len(scan))])
+        for tile, count in vm._pending_count.items():
+            held = len(vm._tiles[tile][0]) if tile in vm._tiles else 0
+            assert count < max(vm.merge_every_points, held) + len(scan)
+    after = vm.points()
+    np.testing.assert_array_equal(after, before)
+
+
+def test_voxel_downsample_keeps_the_first_point_of_each_voxel_in_input_order():
+    pts = np.array([[0.01, 0.01, 0.0], [0.5, 0.5, 0.5], [0.02, 0.03, 0.01], [0.51, 0.52, 0.55], [2.0, 0.0, 0.0]], np.float32)
+    np.testing.assert_array_equal(voxel_downsample(pts, 0.1), pts[[0, 1, 4]])
+    rng = np.random.default_rng(0)
+    many = rng.uniform(-3, 3, size=(5000, 3)).astype(np.float32)
+    _, first = np.unique(voxel_keys(many, 0.2), return_index=True)
+    np.testing.assert_array_equal(voxel_downsample(many, 0.2), many[np.sort(first)])
+
+
+def test_insert_reports_exactly_one_fresh_point_per_new_voxel():
+    rng = np.random.default_rng(11)
+    first = rng.uniform(0.0, 2.0, size=(5000, 3)).astype(np.float32)
+    second = rng.uniform(1.0, 3.0, size=(5000, 3)).astype(np.float32)  # overlaps half of the first in x, y and z
+    vm = VoxelMap(0.05, merge_every_points=100)  # small queues: the second insert checks against merged tiles
+    assert vm.insert(first).sum() == len(np.unique(voxel_keys(first, 0.05)))
+    vm._merge_all()
+    fresh = vm.insert(second)
+    held = np.isin(voxel_keys(second, 0.05), voxel_keys(first, 0.05))
+    assert not (fresh & held).any()  # nothing already held is reported fresh
+    assert fresh.sum() == len(np.unique(voxel_keys(second[~held], 0.05)))  # one per new voxel
+    assert len(vm) == len(np.unique(voxel_keys(np.r_[first, second], 0.05)))
+
+
+def test_graph_mode_map_clouds_follow_the_area_not_the_time_standing_still():
+    """A vehicle standing still for 3 s (30 sweeps with fresh 1 cm range noise) must not keep 30 copies of the scene
+    for the final map rebuild: only voxels not yet mapped are kept, so the clouds saturate."""
+    from frontend_support import events, simulate_drive
+
+    from slam.pipeline import Pipeline
+    from treeslam.config import load_config
+
+    drive = simulate_drive(duration=3.0, speed=0.0, yaw_rate=0.0)
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "graph"}}))
+    kept = []
+    for kind, t, msg in events(drive):
+        pipeline.handle(kind, t, msg)
+        if kind == "scan":
+            kept.append(sum(len(c) for _, c in pipeline._clouds))
+    assert pipeline.stats()["registered"] == len(drive.scans) == 30
+    first, total = kept[0], kept[-1]
+    assert total < 6 * first, (first, total)  # one full copy per sweep would be 30x
+    # saturating, not linear: the noise still finds a few new voxels, but the last second adds a fraction of the first
+    assert kept[-1] - kept[-11] < 0.3 * (kept[9] - kept[0] + first), kept
