@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import pickle
 import time
 from dataclasses import dataclass, replace
 
@@ -94,6 +96,55 @@ def record(site: str, speed: float, seed: int, duration: float | None):
         pipeline.handle(kind, t, msg)
     front_seconds = time.perf_counter() - started
     return config, sim, pipeline, recorder, front_seconds
+
+
+def merge(base: dict, overrides: dict) -> dict:
+    """``base`` with nested ``overrides`` applied."""
+    out = dict(base)
+    for key, value in overrides.items():
+        out[key] = merge(out[key], value) if isinstance(value, dict) else value
+    return out
+
+
+class CachedDetector:
+    """The trunk detector memoised by frame stamp (its input, the front end's local cloud, does not change between
+    replays of one recording), kept in a pickle."""
+
+    def __init__(self, detector, path: str):
+        self.detector, self.path = detector, path
+        self.memo = pickle.load(open(path, "rb")) if path and os.path.exists(path) else {}
+
+    def __call__(self, cloud, stamp):
+        if stamp not in self.memo:
+            self.memo[stamp] = self.detector(cloud, stamp)
+        return self.memo[stamp]
+
+    def save(self) -> None:
+        if self.path:
+            with open(self.path, "wb") as fh:
+                pickle.dump(self.memo, fh)
+
+
+def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = ""):
+    """``record`` once, or load its result from the pickle ``cache`` (written when missing).
+
+    Returns (config, sim, pipeline, events, front_seconds); a loaded pipeline only serves ``map_points``.
+    """
+    from sim.run import Simulation
+    from slam.pipeline import Pipeline
+
+    if cache and os.path.exists(cache):
+        with open(cache, "rb") as fh:
+            config, events, clouds, front_seconds = pickle.load(fh)
+        config = type(config).model_validate(config.model_dump(mode="json"))  # fields added since the pickle
+        pipeline = Pipeline(config)
+        pipeline._clouds = clouds
+        return config, Simulation(config), pipeline, events, front_seconds
+    config, sim, pipeline, recorder, front_seconds = record(site, speed, seed, duration)
+    if cache:
+        with open(cache, "wb") as fh:
+            pickle.dump((config, recorder.events, pipeline._clouds, front_seconds), fh)
+    return config, sim, pipeline, recorder.events, front_seconds
 
 
 def replay(events, graph_config, extrinsics, detector):
@@ -173,6 +224,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--duration", type=float, default=None, help="seconds (default: the whole loop)")
     parser.add_argument("--json", default="", help="write the rows to this JSON file")
+    parser.add_argument("--cache", default="", help="pickle of the front-end recording per site (SITE is replaced), "
+                        "written when missing, and of the trunk detections next to it: replays skip the front end "
+                        "and the detector")
+    parser.add_argument("--variants", default="", help="JSON list of [name, graph-config overrides] replacing the "
+                        "ablations, e.g. [[\"+loop closure\", {}]]")
     args = parser.parse_args()
     from slam.graph.config import GraphConfig
     from slam.graph.detect import make_dbh_detector
@@ -183,23 +239,29 @@ def main() -> None:
         ("+landmarks", dict(use_loop_closure=False)),
         ("+loop closure", dict()),
     ]
+    if args.variants:
+        variants = [tuple(v) for v in json.loads(args.variants)]
     rows = []
     for site in args.sites.split(","):
-        config, sim, pipeline, recorder, front_seconds = record(site, args.speed, args.seed, args.duration)
-        stamps, front = recorder.trajectory()
+        cache = args.cache.replace("SITE", site) if args.cache else ""
+        config, sim, pipeline, events, front_seconds = load_or_record(site, args.speed, args.seed, args.duration, cache)
+        frames = [m for k, m in events if k == "frame"]
+        stamps, front = np.array([f.stamp for f in frames]), np.stack([f.T_world_base for f in frames])
         duration = stamps[-1] - stamps[0]
         print(f"# {site}: {len(stamps)} scans, {duration:.0f} s, front end {front_seconds:.0f} s ({duration / front_seconds:.2f}x real time)", flush=True)
         results = [("icp (paper)", stamps, front, [], {})]
-        detector = make_dbh_detector(config)
+        detector = CachedDetector(make_dbh_detector(config), cache.replace(".pkl", "-detections.pkl") if cache else "")
         for name, overrides in variants:
-            graph_config = GraphConfig(**{**config.slam.graph.model_dump(), **overrides})
-            backend, seconds = replay(recorder.events, graph_config, pipeline.extrinsics, detector)
+            graph_config = GraphConfig.model_validate(merge(config.slam.graph.model_dump(), overrides))
+            backend, seconds = replay(events, graph_config, pipeline.extrinsics, detector)
             s, p = backend.trajectory()
             stats = backend.stats()
             info = {"backend_s": round(seconds, 1), "keyframes": stats.get("keyframes", 0),
                     "landmarks": stats.get("landmarks_confirmed", 0), "loop_closures": stats.get("loop_closures", 0),
-                    "isam2_ms_median": round(stats.get("isam2_update_ms_median", float("nan")), 2)}
+                    "isam2_ms_median": round(stats.get("isam2_update_ms_median", float("nan")), 2),
+                    "icp_scale": round(stats.get("icp_scale", 1.0), 5), "trunk_range_bias_cm": round(100 * stats.get("trunk_range_bias_m", 0.0), 2)}
             results.append((name, s, p, backend.trees(), info))
+        detector.save()
         results.append(("truth poses", stamps, sim.base_poses(stamps), [], {}))
         for name, s, p, landmarks, info in results:
             row = {"site": site, **evaluate_variant(name, s, p, landmarks, sim, pipeline, config), **info}

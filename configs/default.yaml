@@ -75,6 +75,8 @@ dbh:
   max_dbh_m: 2.0
   min_cylinder_share: 0.5
   model_error_ratio: 0.3
+  out_of_roundness: 0.0375
+  surface_noise_m: 0.015
   max_tilt_deg: 35.0
   max_cylinder_spread: 0.25
   continuity_filter: true
@@ -122,6 +124,11 @@ slam:
     use_landmarks: true
     use_loop_closure: true
     icp_information_scale: 0.1
+    estimate_icp_scale: true
+    icp_scale_sigma: 0.01
+    estimate_trunk_range_bias: true
+    trunk_range_bias_prior_m: 0.0
+    trunk_range_bias_sigma_m: 0.02
     icp_min_sigma_m: 0.01
     icp_min_sigma_rad: 0.002
     fallback_sigma_m: 1.0
@@ -155,6 +162,7 @@ slam:
       slope_slip_gain: 3.0
     landmark:
       sigma_xy_m: 0.05
+      sigma_tangential_m: 0.015
       max_range_m: 15.0
       gate_chi2: 9.21
       radius_tolerance_m: 0.05
@@ -188,6 +196,9 @@ service:
   input:
     key_style: bridge_ros2dds
     ros_domain_id: 0
+    ros_liveliness: true
+    ros_node_name: treeslam
+    ros_namespace: /
     lidar_key: null
     imu_key: null
     odom_key: null

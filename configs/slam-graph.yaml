@@ -11,6 +11,11 @@ slam:
     use_landmarks: true
     use_loop_closure: true
     icp_information_scale: 0.1
+    estimate_icp_scale: true
+    icp_scale_sigma: 0.01
+    estimate_trunk_range_bias: true
+    trunk_range_bias_prior_m: 0.0
+    trunk_range_bias_sigma_m: 0.02
     icp_min_sigma_m: 0.01
     icp_min_sigma_rad: 0.002
     fallback_sigma_m: 1.0
@@ -44,6 +49,7 @@ slam:
       slope_slip_gain: 3.0
     landmark:
       sigma_xy_m: 0.05
+      sigma_tangential_m: 0.015
       max_range_m: 15.0
       gate_chi2: 9.21
       radius_tolerance_m: 0.05

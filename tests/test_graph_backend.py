@@ -176,3 +176,29 @@ def test_frames_without_a_dense_cloud_skip_landmarks_and_say_why(short_loop):
     assert backend.skipped_factors()["landmarks:no_detection_cloud_in_frames"] == keyframes
     assert backend.trees() == []
     assert error.max() <= position_errors(short_loop.front, short_loop.truth).max() + 0.02
+
+
+def _path_length(poses: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+
+
+def test_icp_scale_and_trunk_range_bias_are_estimated_so_the_path_keeps_its_length():
+    """A front end 0.2 % short and trunk axes 1 cm too close (one-sided arcs) shrink the path between the
+    sightings of a stem from ahead and from behind; estimating the ICP scale and the range bias undoes it."""
+    info = np.diag([5e7, 5e7, 3e6, 2.5e5, 2.5e5, 1e5])
+    errors = {True: [], False: []}
+    for seed in (3, 4, 5):
+        scenario = loop_scenario(laps=0.9, front_yaw_drift_deg_per_m=0.0, front_scale=0.998, detection_noise_m=0.01, seed=seed)
+        truth_length = _path_length(scenario.truth)
+        for estimate in (True, False):
+            backend = GraphBackend(GraphConfig(use_imu=False, use_wheel=False, use_loop_closure=False, estimate_icp_scale=estimate,
+                                               estimate_trunk_range_bias=estimate),
+                                   trunk_detector=scenario.detector(range_bias_m=0.01))
+            run_scenario(backend, scenario, frames=scenario.frames(information=info))
+            errors[estimate].append(abs(_path_length(backend.trajectory()[1]) / truth_length - 1.0))
+            if estimate:
+                stats = backend.stats()
+                assert 0.002 < stats["trunk_range_bias_m"] < 0.012, stats
+                assert stats["icp_scale"] > 1.0003, stats
+    assert min(errors[False]) > 0.0015  # without the estimates the path stays ~0.2 % short
+    assert np.mean(errors[True]) < 0.6 * np.mean(errors[False]), errors

@@ -1,4 +1,4 @@
-"""Trunk landmark factor: analytic Jacobians against numerical differentiation, and its error."""
+"""Trunk landmark and scaled ICP factors: analytic Jacobians against numerical differentiation, and their errors."""
 
 from __future__ import annotations
 
@@ -79,3 +79,47 @@ def test_a_landmark_is_recovered_from_three_poses():
     values.insert(L(0), np.array([0.0, 0.0]))
     result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
     np.testing.assert_allclose(result.atPoint2(L(0)), truth, atol=1e-6)
+
+
+def _numerical_factor_jacobian(factor, values, eps=1e-6) -> np.ndarray:
+    """Central differences of ``factor.unwhitenedError`` over its keys (Pose3 ``x`` by right retraction,
+    Point2 ``l`` and 1-vectors additively)."""
+    columns = []
+    for key in factor.keys():
+        kind = chr(gtsam.Symbol(key).chr())
+        value = values.atPose3(key) if kind == "x" else values.atPoint2(key) if kind == "l" else values.atVector(key)
+        for i in range(6 if kind == "x" else len(value)):
+            d = np.zeros(6 if kind == "x" else len(value))
+            d[i] = eps
+            errors = []
+            for sign in (1.0, -1.0):
+                moved = gtsam.Values(values)
+                moved.update(key, value.retract(sign * d) if kind == "x" else value + sign * d)
+                errors.append(factor.unwhitenedError(moved))
+            columns.append((errors[0] - errors[1]) / (2 * eps))
+    return np.column_stack(columns)
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_scaled_icp_and_range_bias_trunk_factors_match_central_differences(rng, trial):
+    from gtsam.symbol_shorthand import D, S
+
+    from slam.graph.factors import scaled_between_factor
+
+    for _ in range(trial + 1):
+        a, b, rel = _random_pose(rng), _random_pose(rng), _random_pose(rng)
+    values = gtsam.Values()
+    values.insert(X(0), a)
+    values.insert(X(1), b)
+    values.insert(S(0), np.array([1.0 + rng.normal(0, 0.01)]))
+    values.insert(L(0), rng.normal(0, 5, 2))
+    values.insert(D(0), np.array([rng.normal(0, 0.02)]))
+    unit6, unit2 = gtsam.noiseModel.Unit.Create(6), gtsam.noiseModel.Unit.Create(2)
+    for factor in (scaled_between_factor(X(0), X(1), S(0), rel.matrix(), unit6),
+                   trunk_factor(X(0), L(0), rng.normal(0, 4, 3), unit2, range_bias_key=D(0))):
+        np.testing.assert_allclose(factor.linearize(values).jacobian()[0], _numerical_factor_jacobian(factor, values), atol=1e-6)
+    # at scale 1 the scaled factor is gtsam's BetweenFactorPose3
+    values.update(S(0), np.ones(1))
+    plain = gtsam.BetweenFactorPose3(X(0), X(1), rel, unit6)
+    np.testing.assert_allclose(scaled_between_factor(X(0), X(1), S(0), rel.matrix(), unit6).unwhitenedError(values),
+                               plain.unwhitenedError(values), atol=1e-10)

@@ -2,11 +2,12 @@
 
 States at keyframes: X (Pose3, base in the map frame), V (world velocity),
 B (IMU bias); trunk landmarks L (Point2, see ``slam.graph.factors``).
-Between consecutive keyframes: the front end's ICP step (its information),
-wheel odometry (skid-steer noise) and IMU preintegration (CombinedImuFactor).
+Between consecutive keyframes: the front end's ICP step (its information, its
+translation times the shared scale S(0)), wheel odometry (skid-steer noise) and
+IMU preintegration (CombinedImuFactor). Trunk sightings share a range bias D(0).
 ISAM2 gets only the new factors and values at each keyframe. Non-keyframe
 poses are their keyframe's optimised pose times the front end's relative
-motion. Every factor that cannot be added is counted in ``skipped_factors``
+motion (scaled by S(0)). Every factor that cannot be added is counted in ``skipped_factors``
 with its reason, and the graph always stays connected.
 """
 
@@ -19,15 +20,16 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, D, L, S, V, X
 from scipy.spatial.transform import Rotation
 
 from slam.frame import Frame, FrameResult
 from slam.graph.config import GraphConfig
-from slam.graph.factors import between_pose_factor, landmark_merge_factor, trunk_factor
+from slam.graph.factors import between_pose_factor, landmark_merge_factor, scaled_between_factor, trunk_factor
 from slam.graph.imu import ImuBuffer, imu_factor, predict
 from slam.graph.landmarks import Landmark, LandmarkMap, Observation, TrunkDetection, TrunkDetector
 from slam.graph.loop import match_constellation
+from slam.graph.checkpoint import GraphState, InputLog, graph_state, restore_graph
 from slam.graph.noise import NoiseModels, pose3_from_matrix, slope_angle
 from slam.types import ImuSample, OdomSample, TreeRecord
 from treeslam.geometry import interpolate_poses, invert_se3, se3_from_quat, transform_points
@@ -124,20 +126,26 @@ class GraphBackend:
         self._imu_disabled_reason = ""
         self._last_loop_kf = -10**9
         self._roll_pitch_anchored = False
+        self._icp_scale_in_graph = False
         self._x0_initial = np.eye(4)
+        self._seed, self._extrinsics = seed, extrinsics
+        self.inputs = InputLog()  # what state() saves and restore() replays
 
     # --- sensor input ---------------------------------------------------------------------------
     def add_imu(self, sample: ImuSample) -> None:
+        self.inputs.record_imu(sample)
         if not self.imu.add(sample):
             self.counters["imu_samples_rejected"] += 1
 
     def add_odom(self, sample: OdomSample) -> None:
+        self.inputs.record_odom(sample)
         if not self.odom.add(sample):
             self.counters["odom_samples_rejected"] += 1
 
     # --- frames ---------------------------------------------------------------------------------
     def add_frame(self, frame: Frame) -> FrameResult:
         """Place one front-end frame: a new keyframe (graph update) or a pose relative to the last one."""
+        self.inputs.record_frame(frame)
         T_front = np.asarray(frame.T_world_base, float)
         stamp = float(frame.stamp)
         if not np.all(np.isfinite(T_front)) or (self._frame_stamps and stamp <= self._frame_stamps[-1]):
@@ -160,7 +168,17 @@ class GraphBackend:
                            trees_changed=trees_changed)
 
     def _frame_pose(self, i: int) -> np.ndarray:
-        return self._kf_opt[self._frame_kf[i]] @ self._frame_rel[i]
+        return self._kf_opt[self._frame_kf[i]] @ self._scaled(self._frame_rel[i])
+
+    def icp_scale(self) -> float:
+        """The estimated scale of the front end's translations (1 when not estimated)."""
+        return float(self.estimate.atVector(S(0))[0]) if self.estimate.exists(S(0)) else 1.0
+
+    def _scaled(self, T_rel: np.ndarray) -> np.ndarray:
+        """Front-end relative motion(s) (4,4) or (N,4,4) with the translation times the estimated ICP scale."""
+        out = np.array(T_rel, float, copy=True)
+        out[..., :3, 3] *= self.icp_scale()
+        return out
 
     def _is_keyframe(self, stamp: float, T_front: np.ndarray) -> bool:
         if not self._kf_stamps:
@@ -195,6 +213,10 @@ class GraphBackend:
                 values.insert(V(0), v0)
                 values.insert(B(0), gtsam.imuBias.ConstantBias())
             self.imu.integrate(stamp - 1e9, stamp, gtsam.imuBias.ConstantBias())  # drop what came before
+            if cfg.use_landmarks and cfg.estimate_trunk_range_bias:
+                bias0 = np.full(1, cfg.trunk_range_bias_prior_m)
+                graph.add(gtsam.PriorFactorVector(D(0), bias0, self.noise.prior_trunk_range_bias()))
+                values.insert(D(0), bias0)
         else:
             guess = self._add_motion_factors(frame, T_front, stamp, k, graph, values, use_imu)
         self._kf_stamps.append(stamp)
@@ -232,13 +254,16 @@ class GraphBackend:
         T_prev = self._kf_opt[prev]
         rel_front = invert_se3(self._kf_front[prev]) @ T_front
         constrained = 0
-        guess = T_prev @ rel_front
+        guess = T_prev @ self._scaled(rel_front)
         if not cfg.use_icp:
             self._skip("icp", "disabled")
         elif frame.information is None or frame.status != "ok":
             self._skip("icp", frame.reason or "registration_failed")
         else:
-            graph.add(between_pose_factor(X(prev), X(k), rel_front, self.noise.icp_between(frame.information)))
+            if self._icp_scale_in_graph:
+                graph.add(scaled_between_factor(X(prev), X(k), S(0), rel_front, self.noise.icp_between(frame.information)))
+            else:
+                graph.add(between_pose_factor(X(prev), X(k), rel_front, self.noise.icp_between(frame.information)))
             constrained += 1
         rel_odom, why = self.odom.relative(t0, stamp)
         if not cfg.use_wheel:
@@ -361,7 +386,7 @@ class GraphBackend:
         """Detect, associate, create/confirm landmarks and add their factors; then try a loop closure."""
         cfg = self.config
         lmap = self.landmarks
-        detections = self._detect(self._kf_front[k], stamp)
+        detections = self.inputs.detect(self._detect, self._kf_front[k], stamp, self.skipped)  # recorded for restore()
         changed: set[int] = set()
         if len(detections) < 3:
             self._skip("landmarks", "fewer_than_3_trunks")
@@ -369,7 +394,7 @@ class GraphBackend:
             points = np.array([np.asarray(d.point_base, float) for d in detections])
             radii = np.array([float(d.radius) for d in detections])
             R2 = guess[:2, :2]
-            cov_base = np.stack([self.noise.landmark_covariance(d.covariance_xy) for d in detections])
+            cov_base = np.stack([self.noise.landmark_covariance(d.covariance_xy, d.point_base) for d in detections])
             cov_world = np.einsum("ij,djk,lk->dil", R2, cov_base, R2)
             world = transform_points(guess, points)
             heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
@@ -380,7 +405,7 @@ class GraphBackend:
                 lm.observations.append(obs)
                 changed.add(lm.landmark_id)
                 if lm.in_graph:
-                    graph.add(trunk_factor(X(k), L(lm.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+                    graph.add(self._trunk_factor(k, lm.landmark_id, obs))
                 elif len(lm.observations) >= cfg.landmark.confirm_after:
                     self._confirm(lm, graph, values)
                 else:
@@ -392,6 +417,11 @@ class GraphBackend:
         self.counters["landmarks_confirmed"] = len(lmap.confirmed())
         return changed, loop_closed
 
+    def _trunk_factor(self, k: int, landmark_id: int, obs: Observation) -> gtsam.CustomFactor:
+        """The observation factor of X(k) and L(landmark_id), with the shared range bias D(0) when estimated."""
+        bias_key = D(0) if self.config.estimate_trunk_range_bias else None
+        return trunk_factor(X(k), L(landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world), bias_key)
+
     def _observed_xy(self, lm: Landmark) -> np.ndarray:
         """World-plane position of a landmark from its observations and the current keyframe poses."""
         poses = self._kf_opt[[o.keyframe for o in lm.observations]]
@@ -399,12 +429,20 @@ class GraphBackend:
         return np.mean(np.einsum("nij,nj->ni", poses[:, :3, :3], points) + poses[:, :3, 3], axis=0)[:2]
 
     def _confirm(self, lm: Landmark, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        """A tentative landmark seen often enough enters the graph with all its observations."""
+        """A tentative landmark seen often enough enters the graph with all its observations.
+
+        The first one also brings the ICP scale ``S(0)``: only trunk sightings observe it without bias
+        (wheel odometry slips 2-5 %, which would make a scale estimated from it far worse than none).
+        """
+        if self.config.use_icp and self.config.estimate_icp_scale and not self._icp_scale_in_graph:
+            graph.add(gtsam.PriorFactorVector(S(0), np.ones(1), self.noise.prior_icp_scale()))
+            values.insert(S(0), np.ones(1))
+            self._icp_scale_in_graph = True
         lm.xy = self._observed_xy(lm)
         lm.confirmed = lm.in_graph = True
         values.insert(L(lm.landmark_id), lm.xy.copy())
         for obs in lm.observations:
-            graph.add(trunk_factor(X(obs.keyframe), L(lm.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+            graph.add(self._trunk_factor(obs.keyframe, lm.landmark_id, obs))
 
     def _merge(self, keep: Landmark, merged: Landmark, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """``merged`` is the same trunk as ``keep``: tie them in the graph; later sightings go to ``keep``."""
@@ -413,7 +451,7 @@ class GraphBackend:
             graph.add(landmark_merge_factor(L(keep.landmark_id), L(merged.landmark_id), noise))
         elif keep.in_graph:
             for obs in merged.observations:
-                graph.add(trunk_factor(X(obs.keyframe), L(keep.landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world)))
+                graph.add(self._trunk_factor(obs.keyframe, keep.landmark_id, obs))
         merged.merged_into = keep.landmark_id
         keep.observations = sorted(keep.observations + merged.observations, key=lambda o: o.keyframe)
         self.landmarks.merged += 1
@@ -476,11 +514,29 @@ class GraphBackend:
             elif lm.merged_into is None:
                 lm.xy = self._observed_xy(lm)
 
+    # --- checkpoints ----------------------------------------------------------------------------
+    def state(self) -> GraphState:
+        """A picklable checkpoint: the recorded inputs (``slam.graph.checkpoint``), not the ISAM2 tree."""
+        return graph_state(self)
+
+    def restore(self, state: GraphState) -> None:
+        """Rebuild the graph of ``state()`` by replaying its inputs into a fresh ISAM2 (no detection is re-run).
+
+        Raises ``StateError`` (and leaves this back end untouched) if it is not fresh or the replay differs.
+        """
+        if len(self.inputs) or self._frame_stamps:
+            from slam.pipeline import StateError
+
+            raise StateError("a graph back end can only be restored before it gets any input")
+        fresh = type(self)(self.config, self._extrinsics, trunk_detector=self.detector, seed=getattr(state, "seed", self._seed))
+        restore_graph(fresh, state)
+        self.__dict__.update(fresh.__dict__)
+
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Stamps (N,) and optimised poses (N,4,4) of every frame."""
         if not self._frame_stamps:
             return np.zeros(0), np.zeros((0, 4, 4))
-        poses = np.einsum("nij,njk->nik", self._kf_opt[np.asarray(self._frame_kf)], np.stack(self._frame_rel))
+        poses = np.einsum("nij,njk->nik", self._kf_opt[np.asarray(self._frame_kf)], self._scaled(np.stack(self._frame_rel)))
         return np.asarray(self._frame_stamps), poses
 
     def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -507,6 +563,8 @@ class GraphBackend:
         out["landmarks_pruned"] = self.landmarks.pruned
         out["landmarks_merged"] = self.landmarks.merged
         out.setdefault("loop_closures", 0)
+        out["icp_scale"] = self.icp_scale()
+        out["trunk_range_bias_m"] = float(self.estimate.atVector(D(0))[0]) if self.estimate.exists(D(0)) else 0.0
         for key, n in self.skipped.items():
             out["skipped_factor_" + key.replace(":", "_")] = n
         if self.update_seconds:

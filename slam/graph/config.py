@@ -79,7 +79,12 @@ class LandmarkConfig(StrictModel):
     """Trunk landmarks: measurement noise, association and life cycle."""
 
     sigma_xy_m: float = Field(0.05, gt=0)
-    """Smallest sigma of a trunk-axis position measurement, metres (added to the detector's covariance)."""
+    """Smallest sigma of a trunk-axis position measurement along the line of sight (range), metres (added to the
+    detector's covariance). A one-sided arc places the axis poorly in range: the simulated mature loop's detections
+    sit 0.75 cm too close (median) with a 2-4 cm spread."""
+    sigma_tangential_m: float = Field(0.015, gt=0)
+    """Smallest sigma of a trunk-axis position across the line of sight (bearing), metres. Unbiased and about 1 cm
+    on the simulated mature loop."""
     max_range_m: float = Field(15.0, gt=0)
     """Trunks further than this from the sensor are ignored, metres."""
     gate_chi2: float = Field(9.21, gt=0)
@@ -145,6 +150,20 @@ class GraphConfig(StrictModel):
     """Close loops by matching trunk constellations."""
     icp_information_scale: float = Field(0.1, gt=0, le=1)
     """Scale on the front end's ICP information (ICP information is known to be overconfident)."""
+    estimate_icp_scale: bool = True
+    """The ICP factors share one translation scale ``S(0)`` that the graph estimates: scan-to-map ICP
+    under-estimates translation by ~0.1-0.2 % (the simulated mature loop), a bias that white between factors
+    cannot absorb and that thins every stem seen from both sides. Trunk sightings observe the scale: ``S(0)``
+    enters the graph with the first confirmed landmark (never from wheel odometry alone, which slips)."""
+    icp_scale_sigma: float = Field(0.01, gt=0, le=0.5)
+    """Prior sigma of that scale around 1 (dimensionless)."""
+    estimate_trunk_range_bias: bool = True
+    """Trunk sightings share one range bias ``D(0)`` (m, along the line of sight) that the graph estimates: the
+    one-sided arc a keyframe sees gives too small a radius and an axis too close (0.75 cm, simulated mature loop)."""
+    trunk_range_bias_prior_m: float = Field(0.0, ge=-0.1, le=0.1)
+    """Prior mean of that range bias, metres (a detector calibration; positive: axes reported too close)."""
+    trunk_range_bias_sigma_m: float = Field(0.02, gt=0)
+    """Prior sigma of that range bias, metres."""
     icp_min_sigma_m: float = Field(0.01, gt=0)
     """Floor on the ICP translation sigma per keyframe step, metres."""
     icp_min_sigma_rad: float = Field(0.002, gt=0)

@@ -75,6 +75,14 @@ class NoiseModels:
         floor = np.r_[np.full(3, self.config.icp_min_sigma_rad), np.full(3, self.config.icp_min_sigma_m)] ** 2
         return gtsam.noiseModel.Gaussian.Covariance(covariance + np.diag(floor))
 
+    def prior_icp_scale(self) -> gtsam.noiseModel.Base:
+        """Prior on the ICP translation scale (a 1-vector around 1)."""
+        return gtsam.noiseModel.Isotropic.Sigma(1, self.config.icp_scale_sigma)
+
+    def prior_trunk_range_bias(self) -> gtsam.noiseModel.Base:
+        """Prior on the trunk detector's range bias (a 1-vector, m, around ``trunk_range_bias_prior_m``)."""
+        return gtsam.noiseModel.Isotropic.Sigma(1, self.config.trunk_range_bias_sigma_m)
+
     def fallback_between(self) -> gtsam.noiseModel.Base:
         """A weak link that keeps the graph connected when no sensor constrains a keyframe step."""
         return gtsam.noiseModel.Isotropic.Sigma(6, self.config.fallback_sigma_m)
@@ -94,9 +102,17 @@ class NoiseModels:
             kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(k)
         return gtsam.noiseModel.Robust.Create(kernel, base)
 
-    def landmark_covariance(self, covariance_xy: np.ndarray | None) -> np.ndarray:
-        """A detection's 2x2 position covariance (m^2) plus the configured floor."""
-        floor = np.eye(2) * self.config.landmark.sigma_xy_m**2
+    def landmark_covariance(self, covariance_xy: np.ndarray | None, point_base: np.ndarray | None = None) -> np.ndarray:
+        """A detection's 2x2 position covariance (m^2) plus the configured floor.
+
+        The floor is ``sigma_xy_m`` along the line of sight to ``point_base`` (the axis in the base frame, m)
+        and ``sigma_tangential_m`` across it; isotropic ``sigma_xy_m`` without a point.
+        """
+        lm = self.config.landmark
+        floor = np.eye(2) * lm.sigma_xy_m**2
+        if point_base is not None and np.linalg.norm(np.asarray(point_base, float)[:2]) > 1e-6:
+            u = np.asarray(point_base, float)[:2] / np.linalg.norm(np.asarray(point_base, float)[:2])
+            floor = lm.sigma_xy_m**2 * np.outer(u, u) + lm.sigma_tangential_m**2 * (np.eye(2) - np.outer(u, u))
         if covariance_xy is None:
             return floor
         cov = np.asarray(covariance_xy, float)[:2, :2]
