@@ -1,0 +1,32 @@
+"""The front-end evaluation bench's own parts: the truth-pose map it builds without a second raycast."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim  # noqa: F401  (sim before treeslam.config)
+
+
+@pytest.fixture(scope="module")
+def frontend_eval():
+    path = Path(__file__).resolve().parents[1] / "bench" / "frontend_eval.py"
+    spec = importlib.util.spec_from_file_location("frontend_eval", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_world_points_match_the_simulators_exact_placement(frontend_eval):
+    """Each point placed with the truth pose at its own time equals the simulator's ``ScanHits.world_points``
+    (same rays, same noise) to float32 precision of the lidar-frame points: < 0.1 mm at up to 100 m."""
+    simulation = frontend_eval._simulation("young", "loop", 1.0, 2.0)
+    for index in (0, 13):
+        scan, hits = simulation.scan(index)
+        placed = frontend_eval.world_points(simulation, scan)
+        assert placed.shape == hits.world_points.shape
+        assert np.abs(placed - hits.world_points).max() < 1e-4
+    # a wrong time (the sweep's start for every point) is 5-10 cm off at 1 m/s: the check can fail
+    scan.times[:] = 0.0
+    assert np.abs(frontend_eval.world_points(simulation, scan) - hits.world_points).max() > 0.05
