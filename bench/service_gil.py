@@ -8,7 +8,13 @@ process idle (the machine's own scheduling noise). Waits over 15 ms are
 attributed to the innermost pipeline stage running at that moment (stages
 wrapped by name: these are the calls that hold the GIL).
 
-    nice -n 10 .venv/bin/python bench/service_gil.py [--mode graph|icp] [--duration 10]
+With ``--process`` the pipeline runs in its child process
+(``service.process.PipelineProcess``, as ``treeslam serve`` runs it) and the
+main thread only forwards the events and waits for the replies, as the
+worker does: the probe then measures what is left of the wait in the
+service's process (stages run in the child, so no attribution).
+
+    nice -n 10 .venv/bin/python bench/service_gil.py [--mode graph|icp] [--duration 10] [--process]
 """
 
 from __future__ import annotations
@@ -88,6 +94,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mode", choices=["graph", "icp"], default="graph")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of simulated drive")
+    parser.add_argument("--process", action="store_true", help="the pipeline in its own process, as treeslam serve runs it")
     args = parser.parse_args()
     if not 0 < args.duration <= 60:
         parser.error("bounded benchmark: --duration in (0, 60]")
@@ -101,19 +108,28 @@ def main() -> int:
     simulation = Simulation(config)
     events = list(simulation.events())
     spans: list[tuple[float, float, str]] = []
-    for (module, path), label in STAGES.items():
-        _wrap(spans, module, path, label)
-    pipeline = Pipeline(config, anchor=simulation.truth_trajectory())
+    if args.process:
+        from service.process import PipelineProcess
+
+        pipeline = PipelineProcess(config, anchor=simulation.truth_trajectory())
+        pipeline.stats()  # the child is up
+    else:
+        for (module, path), label in STAGES.items():
+            _wrap(spans, module, path, label)
+        pipeline = Pipeline(config, anchor=simulation.truth_trajectory())
 
     def drive() -> None:
         for kind, t, msg in events:
             pipeline.handle(kind, t, msg)
 
-    print(f"GIL wait of a 1 ms sleeper thread, slam.mode {args.mode}, {args.duration:g} s drive, switch interval 1 ms")
+    where = "in its own process" if args.process else "in this process"
+    print(f"GIL wait of a 1 ms sleeper thread, slam.mode {args.mode}, {args.duration:g} s drive, pipeline {where}, switch interval 1 ms")
     idle, idle_s = _probe(3.0)
     busy, busy_s = _probe(None, drive)
     _line("process idle (peer)", idle, idle_s)
     _line("pipeline running", busy, busy_s)
+    if args.process:
+        pipeline.close()
     blame: Counter = Counter()
     long_waits = [(t, w) for t, w in busy if w > 0.015]
     for t, w in long_waits:

@@ -17,6 +17,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from service.ingest import IngestQueues, Worker
+from service.process import PipelineDied, live_trees, run_on, state_since
 from service.state import ServiceState
 from service.trees import TreeStore
 from slam.types import TreeRecord
@@ -129,7 +130,8 @@ class ServiceCore:
         self.state = ServiceState(state_dir) if state_dir else None
         if self.state is not None:
             self._restore()
-        self.worker = Worker(pipeline, self.queues, on_scan=self._on_scan, on_idle=self._maybe_checkpoint)
+        self.worker = Worker(pipeline, self.queues, on_scan=self._on_scan, on_idle=self._maybe_checkpoint,
+                             on_pipeline_died=self._pipeline_died)
         if self.resumed:
             self.worker.resume_after(self._last_stamp)  # scans the checkpoint already holds are duplicates
 
@@ -137,7 +139,13 @@ class ServiceCore:
     def _restore(self) -> None:
         stored = self.state.load()
         self.store.load(stored.trees)
-        max_id = max((t["id"] for t in stored.trees), default=-1)
+        self._restore_pipeline(stored)
+        self.pose_seq = int(stored.meta.get("pose_seq", 0))
+        log.info("state: %d stored trees, pipeline %s, id offset %d", len(stored.trees), "resumed" if self.resumed else "fresh", self.id_offset)
+
+    def _restore_pipeline(self, stored) -> None:
+        """Resume the pipeline from the stored checkpoint, or shift a fresh one's tree ids past every published one."""
+        max_id = max(self.store.snapshot().payloads, default=-1)
         restored = False
         if stored.pipeline_state is not None and hasattr(self.pipeline, "restore"):
             try:
@@ -152,8 +160,19 @@ class ServiceCore:
             # a fresh pipeline numbers trees from 0 again: shift its ids past every stored one
             self.id_offset = max_id + 1
         self.resumed = restored
-        self.pose_seq = int(stored.meta.get("pose_seq", 0))
-        log.info("state: %d stored trees, pipeline %s, id offset %d", len(stored.trees), "resumed" if restored else "fresh", self.id_offset)
+
+    def _pipeline_died(self) -> None:
+        """The worker's pipeline process died: start a new one from the last checkpoint (published trees stay served)."""
+        respawn = getattr(self.pipeline, "respawn", None)
+        if respawn is None:
+            return
+        respawn()
+        if self.state is not None:
+            self._restore_pipeline(self.state.load())
+        else:
+            self.id_offset = max(self.store.snapshot().payloads, default=-1) + 1
+            self.resumed = False
+        log.warning("pipeline process restarted (%s, tree id offset %d)", "from the last checkpoint" if self.resumed else "fresh map", self.id_offset)
 
     # --- worker hooks -----------------------------------------------------
     def _records(self, records: list[TreeRecord]) -> list[TreeRecord]:
@@ -211,18 +230,13 @@ class ServiceCore:
             self._scans_since_live_trees = 0
 
     def _refresh_trees_from_map(self) -> list[dict]:
-        from slam.trees import trees_on_map
-
         current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
-        points = self.pipeline.map_points()
-        if not len(points):
+        found, n_points = run_on(self.pipeline, live_trees, self.config, current)  # in the pipeline's process
+        if not n_points:
             return []
-        found = trees_on_map(points, self.config, landmarks=current)
-        if isinstance(found, tuple):  # (TreeRecords, the DBH library's estimates)
-            found = found[0]
         found = [replace(t, updated_at=self._last_stamp) for t in found]
         changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
-        log.info("live trees: %d on the map (%d points), %d changed", len(found), len(points), len(changed))
+        log.info("live trees: %d on the map (%d points), %d changed", len(found), n_points, len(changed))
         return self.publish_trees(changed)
 
     def publish_final_trees(self, trees: list[TreeRecord]) -> list[TreeRecord]:
@@ -252,7 +266,10 @@ class ServiceCore:
         pipeline_state = None
         if self._can_checkpoint and hasattr(self.pipeline, "state"):
             try:
-                pipeline_state = self.pipeline.state()
+                # only the map clouds the state file lacks cross the pipe (service.state.CloudTail)
+                pipeline_state = run_on(self.pipeline, state_since, self.state.cloud_stamps)
+            except PipelineDied:
+                raise
             except Exception as exc:  # e.g. a back end without state(): keep the trees, say so once
                 self._can_checkpoint = False
                 log.warning("the pipeline cannot checkpoint (%s): a restart will map afresh (published trees are kept)", exc)
@@ -275,15 +292,26 @@ class ServiceCore:
         if self.state is not None:
             try:
                 if drained:
-                    self._maybe_checkpoint(force=True)
+                    try:
+                        self._maybe_checkpoint(force=True)
+                    except PipelineDied as exc:  # the trees are committed; the map since the last checkpoint is lost
+                        self.worker.pipeline_died(exc)
             finally:
                 self.state.close()
                 self.state = None
         return drained
 
     # --- status -----------------------------------------------------------
+    def _process_status(self) -> dict | None:
+        """The pipeline's child process (None when the pipeline runs in this process)."""
+        if not hasattr(self.pipeline, "respawn"):
+            return None
+        return {"pid": self.pipeline.pid, "alive": self.pipeline.alive, "deaths": self.pipeline.deaths, "last_exitcode": self.pipeline.last_exitcode}
+
     def status(self) -> dict:
         """The ``<prefix>/status`` payload (``docs/schema/status.json``)."""
+        if not self.worker.running:  # else the worker merges them after each step (its counters are its own)
+            self.worker.merge_deferred_errors()
         counters = dict(self.queues.counters)
         counters.update(self.worker.counters)
         stats = dict(self.pipeline_stats)
@@ -316,5 +344,6 @@ class ServiceCore:
             **_pipeline_summary(stats),
             "pipeline": {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))},
             "state": state,
+            "pipeline_process": self._process_status(),
             "last_pose": self.last_pose,
         }

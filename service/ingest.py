@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from service.config import QueueConfig
+from service.process import PipelineDied
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +180,9 @@ class Worker:
     ``on_scan(scan, result)`` is called after each handled scan (the service
     publishes and checkpoints there); ``on_idle()`` every loop turn (periodic
     checkpoints). Exceptions from either or from the pipeline are logged and
-    counted, never raised.
+    counted, never raised. When the pipeline's process dies (``PipelineDied``)
+    the step is abandoned, ``pipeline_errors_process_died`` counted and
+    ``on_pipeline_died()`` called (the service starts a new one there).
     """
 
     def __init__(
@@ -188,11 +191,13 @@ class Worker:
         queues: IngestQueues,
         on_scan: Callable[[Any, Any], None] | None = None,
         on_idle: Callable[[], None] | None = None,
+        on_pipeline_died: Callable[[], None] | None = None,
     ):
         self.pipeline = pipeline
         self.queues = queues
         self.on_scan = on_scan
         self.on_idle = on_idle
+        self.on_pipeline_died = on_pipeline_died
         self.decoder = Decoder()
         self.counters: Counter = Counter()
         self._pending: list[tuple[float, int, str, Any]] = []  # (stamp, n, kind, msg) inertial not yet fed
@@ -212,6 +217,11 @@ class Worker:
         self._thread = threading.Thread(target=self.run, name="treeslam-worker", daemon=True)
         self._thread.start()
 
+    @property
+    def running(self) -> bool:
+        """True while the worker thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
     def join(self, timeout: float | None = None) -> bool:
         """Wait for the worker to drain and stop (after ``queues.close()``); True if it stopped."""
         if self._thread is None:
@@ -230,10 +240,13 @@ class Worker:
                     self._process_scan(scan_env)
                 if finished:
                     self._feed_inertial_until(float("inf"))
+            except PipelineDied as exc:
+                self.pipeline_died(exc)
             except Exception as exc:  # a bug of ours: keep the service alive, count and log it
                 self.error = exc
                 self.counters["worker_errors"] += 1
                 log.exception("worker step failed")
+            self.merge_deferred_errors()
             self.busy_s += time.perf_counter() - start
             if finished:
                 break
@@ -245,9 +258,29 @@ class Worker:
             return
         try:
             fn(*args)
+        except PipelineDied as exc:
+            self.pipeline_died(exc)
         except Exception:
             self.counters["callback_errors"] += 1
             log.exception("service callback failed")
+
+    def merge_deferred_errors(self) -> None:
+        """Count the IMU/odometry samples a pipeline process rejected after ``handle_*`` returned (deferred calls)."""
+        take = getattr(self.pipeline, "take_deferred_errors", None)
+        for kind, n in (take() if take is not None else {}).items():
+            self.counters[f"pipeline_errors_{kind}"] += n
+            self.counters[f"handled_{kind}"] -= n
+
+    def pipeline_died(self, exc: PipelineDied) -> None:
+        """Count a dead pipeline process and let the service start another."""
+        self.counters["pipeline_errors_process_died"] += 1
+        log.error("%s; counted in status errors.pipeline_errors_process_died", exc)
+        if self.on_pipeline_died is not None:
+            try:
+                self.on_pipeline_died()
+            except Exception:
+                self.counters["callback_errors"] += 1
+                log.exception("restarting the pipeline failed")
 
     def _decode(self, envelope: Envelope):
         try:
@@ -291,6 +324,8 @@ class Worker:
             try:
                 handlers[kind](stamp, msg)
                 self.counters[f"handled_{kind}"] += 1
+            except PipelineDied:
+                raise
             except Exception as exc:
                 self.counters[f"pipeline_errors_{kind}"] += 1
                 log.warning("pipeline rejected a %s sample at %.3f: %s", kind, stamp, exc)
@@ -324,6 +359,8 @@ class Worker:
         self._last_fed["lidar"] = stamp
         try:
             result = self.pipeline.handle_scan(stamp, scan)
+        except PipelineDied:
+            raise
         except Exception as exc:
             self.counters["pipeline_errors_lidar"] += 1
             log.warning("pipeline failed on the scan at %.3f: %s", stamp, exc)

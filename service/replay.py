@@ -21,6 +21,7 @@ from typing import Callable, Iterable
 
 from service.core import ServiceCore
 from service.ingest import Envelope
+from service.process import PipelineProcess
 from treeslam.errors import ConfigError
 from treeslam.outputs import prepare_output_dir
 from treeslam.progress import ProgressCallback
@@ -41,15 +42,15 @@ class ReplayResult:
     wall_s: float = 0.0
 
 
-def make_pipeline(config, bag_info=None):
-    """A ``Pipeline`` with the bag's /tf_static extrinsics when it has them, else the config's."""
+def make_pipeline(config, bag_info=None) -> PipelineProcess:
+    """A ``Pipeline`` in its own process (``service.process``) with the bag's /tf_static extrinsics when it has
+    them, else the config's. ``close()`` it when done."""
     from slam.bag import bag_extrinsics
     from slam.frame import Extrinsics
-    from slam.pipeline import Pipeline
 
     if bag_info is not None and config.sensors.use_tf_static:
-        return Pipeline(config, bag_extrinsics(bag_info, config.sensors))
-    return Pipeline(config, Extrinsics.from_sensors(config.sensors))
+        return PipelineProcess(config, bag_extrinsics(bag_info, config.sensors))
+    return PipelineProcess(config, Extrinsics.from_sensors(config.sensors))
 
 
 def feed_events(core: ServiceCore, events: Iterable[tuple[str, float, object]], rate: float | None = None, on_progress: ProgressCallback | None = None, total_scans: int = 0) -> int:
@@ -96,7 +97,8 @@ def replay_events(
     tree and pose updates and answers queries over Zenoh while it runs
     (``config.service.session``); ``listeners`` get every update in process
     (``on_trees(payloads)``, ``on_pose(payload)``); ``out_dir`` gets the
-    same files as ``treeslam map``.
+    same files as ``treeslam map``. ``pipeline`` (default ``make_pipeline(config)``) is closed at the end
+    when it is a ``PipelineProcess``.
     """
     if rate is not None and rate <= 0:
         raise ConfigError(f"--rate must be > 0, got {rate}")
@@ -122,6 +124,8 @@ def replay_events(
     finally:
         if node is not None:
             node.close()
+        if isinstance(pipeline, PipelineProcess):
+            pipeline.close()
     result = ReplayResult(map_result, status, source_stats() if source_stats else {}, out, time.monotonic() - start)
     if out is not None:
         write_replay_outputs(result, config, out)

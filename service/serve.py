@@ -34,6 +34,7 @@ def run_service(config, stop: threading.Event, on_ready: Callable[[dict], None] 
     except BaseException:
         if core.state is not None:
             core.state.close()
+        pipeline.close()
         raise
     try:
         core.start()
@@ -55,3 +56,4 @@ def run_service(config, stop: threading.Event, on_ready: Callable[[dict], None] 
         return core.status()
     finally:
         node.close()
+        pipeline.close()

@@ -46,6 +46,18 @@ class StoredState:
     """``seq``, ``id_offset``, ``last_stamp``, ``checkpoint_stamp``, ``scans``..."""
 
 
+@dataclass
+class CloudTail:
+    """A pipeline's per-scan clouds of which only those from index ``start`` on are carried
+    (``service.process.state_since``: the earlier ones are already in the state file)."""
+
+    stamps: list[float]
+    """The stamps of all the pipeline's clouds (s)."""
+    start: int
+    clouds: list
+    """``(stamp, (N,3) array)`` pairs from ``start`` on."""
+
+
 class ServiceState:
     """The state file of one service (thread-safe: the worker writes, status reads)."""
 
@@ -98,18 +110,28 @@ class ServiceState:
         self.last_commit_s = self._transaction(statements)
         return self.last_commit_s
 
-    def _cloud_statements(self, clouds: list) -> tuple[list[tuple[str, tuple | list]], int]:
-        """SQL that brings the clouds table to ``clouds`` ((stamp, (N,3) array) pairs): only the new ones when
-        the stored ones are its prefix (the pipeline appends), else all of them; and how many bytes that writes."""
-        stamps = [float(stamp) for stamp, _ in clouds]
+    @property
+    def cloud_stamps(self) -> list[float]:
+        """Stamps of the per-scan clouds stored so far (s)."""
+        return list(self._cloud_stamps)
+
+    def _cloud_statements(self, clouds: list | CloudTail) -> tuple[list[tuple[str, tuple | list]], int, list[float]]:
+        """SQL that brings the clouds table to ``clouds`` ((stamp, (N,3) array) pairs, or a ``CloudTail``): only the
+        new ones when the stored ones are its prefix (the pipeline appends), else all of them; the bytes that writes,
+        and the stamps of every cloud the table then holds."""
+        tail = clouds if isinstance(clouds, CloudTail) else CloudTail([float(stamp) for stamp, _ in clouds], 0, clouds)
+        stamps = [float(s) for s in tail.stamps]
         n = len(self._cloud_stamps)
         statements: list[tuple[str, tuple | list]] = []
         if n > len(stamps) or stamps[:n] != self._cloud_stamps:  # another pipeline (a fresh map): start over
             statements.append(("DELETE FROM clouds", ()))
             n = 0
-        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, np.ascontiguousarray(cloud).tobytes()) for i, (_, cloud) in enumerate(clouds[n:], n)]
+        if n < tail.start:
+            raise ServiceError(f"state file {self.path}: the checkpoint leaves out clouds {n}-{tail.start - 1}, which are not stored")
+        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, np.ascontiguousarray(cloud).tobytes())
+                for i, (_, cloud) in enumerate(tail.clouds[n - tail.start:], n)]
         statements.append(("INSERT INTO clouds (idx, stamp, dtype, data) VALUES (?, ?, ?, ?)", rows))
-        return statements, sum(len(row[3]) for row in rows)
+        return statements, sum(len(row[3]) for row in rows), stamps
 
     def checkpoint(self, pipeline_state: object, stamp: float, meta: dict) -> float:
         """Store the pipeline's resumable state (pickled, its clouds incrementally) and counters in one transaction; returns seconds."""
@@ -117,19 +139,20 @@ class ServiceState:
         statements: list[tuple[str, tuple | list]] = []
         clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
         cloud_bytes = 0
-        if isinstance(clouds, list):
-            statements, cloud_bytes = self._cloud_statements(clouds)
+        stamps = None
+        if isinstance(clouds, (list, CloudTail)):
+            statements, cloud_bytes, stamps = self._cloud_statements(clouds)
             pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
         blob = pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL)
         meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob) + cloud_bytes,
-                "checkpoint_clouds": None if clouds is None else len(clouds)}
+                "checkpoint_clouds": None if stamps is None else len(stamps)}
         statements += [
             ("INSERT OR REPLACE INTO pipeline (slot, stamp, state) VALUES (0, ?, ?)", (stamp, blob)),
             ("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()]),
         ]
         self._transaction(statements)
-        if clouds is not None:
-            self._cloud_stamps = [float(s) for s, _ in clouds]
+        if stamps is not None:
+            self._cloud_stamps = stamps
         self.last_checkpoint_s = time.perf_counter() - start
         return self.last_checkpoint_s
 
