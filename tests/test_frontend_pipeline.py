@@ -195,14 +195,14 @@ def test_graph_mode_rebuilds_the_map_from_the_back_ends_final_poses(mature_drive
     result = pipeline.finish(estimate_trees=False)
     assert len(result.stamps) == 30 and result.poses.shape == (30, 4, 4)
     assert len(pipeline._clouds) == pipeline.stats()["registered"]
-    from slam.localmap import VoxelMap
+    from slam.localmap import voxel_keys
     from treeslam.geometry import transform_points
 
     by_stamp = dict(zip(result.stamps.tolist(), result.poses))
-    expected = VoxelMap(0.02)
-    for stamp, cloud in pipeline._clouds:
-        expected.insert(transform_points(by_stamp[stamp], cloud.astype(np.float64)))
-    np.testing.assert_array_equal(result.map_points, expected.points())
+    expected = np.concatenate([transform_points(by_stamp[stamp], cloud.astype(np.float64)) for stamp, cloud in pipeline._clouds])
+    np.testing.assert_allclose(result.map_points, expected, atol=1e-5)  # every kept point, moved by its final pose
+    # each scan kept only voxels not mapped yet, so the map stays near one point per 2 cm voxel without a second thinning
+    assert len(np.unique(voxel_keys(result.map_points, 0.02))) > 0.8 * len(result.map_points)
 
 
 def test_checkpoint_and_restore_continue_exactly_where_the_run_stopped(mature_drive):
