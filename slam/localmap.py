@@ -63,9 +63,13 @@ class VoxelMap:
     map grows with the area for hours, and the queue never holds more than the tile (or 20k points).
     """
 
-    def __init__(self, voxel: float, merge_every_points: int = 20_000) -> None:
+    def __init__(self, voxel: float, merge_every_points: int = 20_000, exact_fresh: bool = False) -> None:
+        """``exact_fresh``: also skip voxels still queued, so that ``insert`` reports each new voxel exactly once
+        (graph mode's coverage map needs that; the output map does not, its merge drops repeats, and the check
+        costs about half an insert)."""
         self.voxel = voxel
         self.merge_every_points = merge_every_points
+        self.exact_fresh = exact_fresh
         self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tile -> (sorted int32 voxel keys inside it, points)
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._pending_count: dict[int, int] = {}
@@ -74,7 +78,8 @@ class VoxelMap:
     def insert(self, points_world: np.ndarray) -> np.ndarray:
         """Add world-frame points (N,3); each voxel keeps the first point it received.
 
-        Returns a boolean mask (N,) of the points that were queued: one per voxel the map did not hold yet."""
+        Returns a boolean mask (N,) of the points that were queued: one per voxel the map did not hold yet
+        (with ``exact_fresh`` off, a voxel still queued from an earlier insert may be reported again)."""
         fresh_mask = np.zeros(len(points_world), bool)
         if len(points_world) == 0:
             return fresh_mask
@@ -92,7 +97,7 @@ class VoxelMap:
             tile = int(tiles[start])
             tile_keys, tile_order = local[start:stop], order[start:stop]
             held = self._tiles.get(tile)
-            queued = self._pending_keys.get(tile)
+            queued = self._pending_keys.get(tile) if self.exact_fresh else None
             for known in (None if held is None else held[0], queued):  # voxels held or queued keep their first point
                 if known is not None and len(tile_keys):
                     pos = np.searchsorted(known, tile_keys)
@@ -101,7 +106,8 @@ class VoxelMap:
             if len(tile_keys) == 0:
                 continue
             fresh_mask[tile_order] = True
-            self._pending_keys[tile] = tile_keys if queued is None else np.insert(queued, np.searchsorted(queued, tile_keys), tile_keys)
+            if self.exact_fresh:
+                self._pending_keys[tile] = tile_keys if queued is None else np.insert(queued, np.searchsorted(queued, tile_keys), tile_keys)
             self._pending.setdefault(tile, []).append((tile_keys, points_world[tile_order]))
             count = self._pending_count.get(tile, 0) + len(tile_keys)
             self._pending_count[tile] = count
@@ -118,10 +124,9 @@ class VoxelMap:
             return
         if len(batches) == 1:
             new_keys, new_points = batches[0]
-        else:  # the batches hold distinct voxels (each insert skips the queued ones): sort them together
-            new_keys = np.concatenate([b[0] for b in batches])
-            order = np.argsort(new_keys, kind="stable")
-            new_keys, new_points = new_keys[order], np.concatenate([b[1] for b in batches])[order]
+        else:
+            new_keys, first = np.unique(np.concatenate([b[0] for b in batches]), return_index=True)  # earliest batch wins
+            new_points = np.concatenate([b[1] for b in batches])[first]
         held = self._tiles.get(tile)
         if held is None:
             self._tiles[tile] = (new_keys, new_points)

@@ -255,7 +255,7 @@ class Pipeline:
     def _empty_map(self) -> VoxelMap:
         """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map that decides
         which points of a scan are new (placed with the front end's poses)."""
-        return VoxelMap(self.config.slam.map_voxel)
+        return VoxelMap(self.config.slam.map_voxel, exact_fresh=self._keep_clouds)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()

@@ -61,7 +61,7 @@ def test_insert_reports_exactly_one_fresh_point_per_new_voxel():
     rng = np.random.default_rng(11)
     first = rng.uniform(0.0, 2.0, size=(5000, 3)).astype(np.float32)
     second = rng.uniform(1.0, 3.0, size=(5000, 3)).astype(np.float32)  # overlaps half of the first in x, y and z
-    vm = VoxelMap(0.05, merge_every_points=100)  # small queues: the second insert checks against merged tiles
+    vm = VoxelMap(0.05, merge_every_points=100, exact_fresh=True)  # small queues: the second insert checks against merged tiles
     assert vm.insert(first).sum() == len(np.unique(voxel_keys(first, 0.05)))
     vm._merge_all()
     fresh = vm.insert(second)
