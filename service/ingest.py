@@ -365,5 +365,6 @@ class Worker:
             self.counters["pipeline_errors_lidar"] += 1
             log.warning("pipeline failed on the scan at %.3f: %s", stamp, exc)
             return
-        self.counters["handled_lidar"] += 1
+        # counted after the service has taken the result, so a status that shows the scan handled also shows its pose and stats
         self._call(self.on_scan, scan, result)
+        self.counters["handled_lidar"] += 1
