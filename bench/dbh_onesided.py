@@ -1,13 +1,16 @@
 """DBH bias of stems seen from one side only, with the lidar's range noise along the rays.
 
-    .venv/bin/python bench/dbh_onesided.py [--trees 60] [--seed 1]
+    .venv/bin/python bench/dbh_onesided.py [--trees 300] [--seed 1]
 
-Ray-casts 60 vertical stems (DBH 12-40 cm) from one, two or four viewpoints 6 m away (0.2 degree azimuth
+Ray-casts vertical stems (DBH 12-40 cm) from one, two or four viewpoints 6 m away (0.2 degree azimuth
 steps, 32 lasers over +-10 degrees, sensor 0.9 m up), adds Gaussian range noise along each ray, and runs
-the DBH library's default method (boxes given, flat ground). Prints bias, median and RMSE of the DBH error
-(cm) per case, and the one-sided case with other RANSAC tolerances and without the cylinder stage: with
-1-2 cm range noise a one-sided arc is fitted too small, and trimming less makes it worse, so the bias is
-in the least-squares fit of a noisy half arc, not in the outlier rejection.
+the DBH library's default method (boxes given, flat ground) three ways: the plain geometric fit
+(``noise_correction`` off, the method before the fix), the default (the corrected score, rays placed from
+the arc each sub-slice covers, sigma estimated from the residuals) and the same given each point's
+viewpoint. Prints bias, median and RMSE of the DBH error (cm) per case, and the one-sided case with other
+settings: with 1-2 cm range noise a one-sided arc is fitted too small by the geometric fit, and trimming
+less makes it worse, so the bias is in the least-squares fit of a noisy half arc, not in the outlier
+rejection (``dbh.fit.debias_cylinders`` has the mechanism).
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ LIDAR_HEIGHT_M = 0.9
 
 
 def ray_cast_stems(n_trees: int, rng: np.random.Generator, range_sigma_m: float, viewpoints: list[np.ndarray]):
-    """Points (N,3), one box per stem and the true DBH (m) of stems 10 m apart, seen from ``viewpoints`` (offsets, m)."""
+    """Points (N,3), one box per stem, the true DBH (m) of stems 10 m apart seen from ``viewpoints`` (offsets, m),
+    and each point's sensor position (N,3)."""
     elevations = np.radians(np.linspace(-10.0, 10.0, 32))
-    points, boxes, truth = [], [], []
+    points, boxes, truth, origins = [], [], [], []
     for i in range(n_trees):
         radius = rng.uniform(0.06, 0.2)
         centre = np.array([10.0 * i, 0.0])
@@ -48,12 +52,14 @@ def ray_cast_stems(n_trees: int, rng: np.random.Generator, range_sigma_m: float,
                 noisy = horizontal[keep] + rng.normal(0.0, range_sigma_m, keep.sum()) * np.cos(elevation)
                 xy = sensor + dirs[hit][keep] * noisy[:, None]
                 points.append(np.c_[xy, z[keep]])
+                origins.append(np.tile([sensor[0], sensor[1], LIDAR_HEIGHT_M], (int(keep.sum()), 1)))
         boxes.append(TreeBox(i, centre[0] - 0.5, centre[1] - 0.5, 0.0, centre[0] + 0.5, centre[1] + 0.5, 3.0))
-    return np.concatenate(points), boxes, np.array(truth)
+    return np.concatenate(points), boxes, np.array(truth), np.concatenate(origins)
 
 
-def score(points, boxes, truth, **overrides) -> str:
-    results = estimate_trees(points, boxes, GroundModel.flat_ground(0.0), DbhConfig(**overrides))
+def score(points, boxes, truth, viewpoints=None, use_viewpoints: bool = False, **overrides) -> str:
+    results = estimate_trees(points, boxes, GroundModel.flat_ground(0.0), DbhConfig(**overrides),
+                             viewpoints=viewpoints if use_viewpoints else None)
     dbh = np.array([r.dbh_m for r in results])
     ok = np.isfinite(dbh)
     err = 100 * (dbh - truth)[ok]
@@ -62,21 +68,25 @@ def score(points, boxes, truth, **overrides) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trees", type=int, default=60)
+    parser.add_argument("--trees", type=int, default=300)
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     views = {"one side": [np.array([-6.0, 0.0])],
              "two sides": [np.array([-6.0, 0.0]), np.array([6.0, 0.0])],
              "four sides": [np.array([-6.0, 0.0]), np.array([6.0, 0.0]), np.array([0.0, 6.0]), np.array([0.0, -6.0])]}
-    print("| views | range noise | default method |\n|---|---|---|")
+    print("| views | range noise | geometric fit (noise_correction off) | default (corrected, no viewpoints) | corrected with viewpoints |")
+    print("|---|---|---|---|---|")
     for name, viewpoints in views.items():
         for sigma in (0.005, 0.01, 0.02):
             cloud = ray_cast_stems(args.trees, np.random.default_rng(args.seed), sigma, viewpoints)
-            print(f"| {name} | {100 * sigma:.1f} cm | {score(*cloud)} |")
+            print(f"| {name} | {100 * sigma:.1f} cm | {score(*cloud, noise_correction=False)} | {score(*cloud)} | "
+                  f"{score(*cloud, use_viewpoints=True)} |", flush=True)
     cloud = ray_cast_stems(args.trees, np.random.default_rng(args.seed), 0.02, views["one side"])
     print("\none side, 2 cm range noise, other settings:\n| setting | result |\n|---|---|")
-    for overrides in ({}, {"ransac_eps_m": 0.04}, {"ransac_eps_m": 0.06}, {"cylinder": "none"}, {"n_cyls": 1}, {"voting": "V_mean"}):
-        print(f"| {overrides or 'default'} | {score(*cloud, **overrides)} |")
+    for overrides in ({"noise_correction": False}, {"noise_correction": False, "ransac_eps_m": 0.04},
+                      {"noise_correction": False, "cylinder": "none"}, {"noise_correction": False, "n_cyls": 1},
+                      {}, {"ransac_eps_m": 0.04}, {"n_cyls": 1}, {"range_noise_m": 0.02}, {"range_noise_m": 0.02, "use_viewpoints": True}):
+        print(f"| {overrides or 'default'} | {score(*cloud, **overrides)} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -91,6 +91,11 @@ NOTES = """
   degrees of freedom of Lukacs et al.'s unconstrained parametrisation but is not their (rho, phi, theta,
   alpha, k) form. After convergence the inliers are re-selected around the 3D cylinder and it is refitted
   (a tilted stem seen along a vertical first guess keeps only a band of inliers otherwise).
+* **Range-noise correction (ours, `dbh.noise_correction`, on by default)**: the geometric fit is biased when the noise
+  runs along the lidar's rays rather than the normals (a one-sided stem comes out about 2 sigma^2 / r thin in radius);
+  C_NLS / C_NLSN then solve the bias-corrected score from the geometric solution (`dbh.fit.debias_cylinders`), with the
+  rays from per-point viewpoints when given, else placed from the arc the sub-slice covers; see "Range noise along
+  the rays" below.
 * **Voting**: V_median / V_mean of the sub-slice diameters.
 * **Plausibility (ours, not the paper's)**: a cylinder is rejected when it leans more than 35 deg, when more than
   a quarter of its inliers' count lies well inside it, or when its diameter exceeds 2 m; a tree is fit_failed
@@ -109,7 +114,7 @@ NOTES = """
   (s_d is itself estimated from k values: 1.84 for k = 2, 1.14 for k = 5), f = 1.2533 for V_median.
 * **model** = `model_error_ratio` (0.3) x the median RMS residual: a least-squares fit runs through the bark's relief, a
   tape rides on its ridges; the same at every height, so voting does not average it.
-* **shape** = `out_of_roundness` (0.0375) x DBH x the median `dbh.fit.roundness_sensitivity`: an oval (n = 2) or lobed
+* **shape** = `out_of_roundness` (0.0175) x DBH x the median `dbh.fit.roundness_sensitivity`: an oval (n = 2) or lobed
   (n = 3) stem seen over part of its circumference is measured rounder or flatter than its mean. The sensitivity is the
   constant term of the least-squares regression of cos(n (theta - phi)) on (1, cos theta, sin theta) over the angles of the
   fit's inliers, RMS over the phase phi: 0 for a stem seen all around, 1.0 (n = 2) on a 180-degree arc, 1.8 on a

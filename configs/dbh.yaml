@@ -20,8 +20,11 @@ dbh:
   max_dbh_m: 2.0
   min_cylinder_share: 0.5
   model_error_ratio: 0.3
-  out_of_roundness: 0.0375
+  out_of_roundness: 0.0175
   surface_noise_m: 0.015
+  noise_correction: true
+  range_noise_m: null
+  noise_min_gap_deg: 60.0
   max_tilt_deg: 35.0
   max_cylinder_spread: 0.25
   continuity_filter: true

@@ -102,7 +102,7 @@ class DbhConfig(StrictModel):
     """Systematic part of dbh_sigma_m as a fraction of the cylinders' RMS residual: a fitted circle runs through
     the middle of the bark's roughness, a tape around its ridges; calibrated on the simulated maps of seed 1
     (bench/dbh_sigma.py, docs/dbh-methods.md)."""
-    out_of_roundness: float = Field(0.0375, ge=0.0, le=0.5)
+    out_of_roundness: float = Field(0.0175, ge=0.0, le=0.5)
     """RMS relative amplitude of a stem's ovality and of its three lobes (each), for the shape part of
     dbh_sigma_m: a stem seen over part of its circumference is measured rounder or flatter than its mean.
     Calibrated with model_error_ratio (Gaussian maximum likelihood) on seed 1 of bench/dbh_sigma.py."""
@@ -110,6 +110,15 @@ class DbhConfig(StrictModel):
     """Shell thickness (1.4826 x median |radial residual|) of a well-registered stem in this sensor's maps, metres;
     a thicker shell counts as map error in dbh_sigma_m. 0.015 m: the simulated HDL-32 (2 cm range noise) on
     truth-pose maps; lower it for a less noisy scanner (TLS)."""
+    noise_correction: bool = True
+    """C_NLS / C_NLSN: remove the bias a lidar's range noise (along the rays, not the normals) gives a geometric fit:
+    stems seen from one side come out about 2 sigma^2 / r thin in radius (docs/dbh-methods.md). The rays come
+    from per-point viewpoints where given, else from the arc each sub-slice covers."""
+    range_noise_m: float | None = Field(None, gt=0.0, le=0.5)
+    """Range noise (one sigma) of the correction, metres; None estimates it per sub-slice from the residuals."""
+    noise_min_gap_deg: float = Field(60.0, ge=0.0, le=360.0)
+    """Without viewpoints, only sub-slices whose points leave an angular gap at least this wide are corrected
+    (seen from one side or a limited range of sides, which the arc model places), degrees."""
     max_tilt_deg: float = Field(35.0, gt=0.0, le=90.0)
     """A cylinder whose axis leans more than this from the vertical is rejected (a branch, not a stem), degrees."""
     max_cylinder_spread: float = Field(0.25, gt=0.0)

@@ -22,6 +22,7 @@ import numpy as np
 from dbh.config import DbhConfig
 from dbh.fit import CylinderBatch, estimate_normals, fit_cylinder_batch, pad_groups, vertical_continuity
 from dbh.ground import GroundModel
+from treeslam.errors import InputError
 from treeslam.progress import ProgressCallback
 
 log = logging.getLogger(__name__)
@@ -107,6 +108,7 @@ class TreeSlices:
     thickness_m: float
     status: list[str]
     reason: list[str]
+    viewpoints: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.tree_ids)
@@ -126,10 +128,19 @@ def select_slices(
     ground: GroundModel,
     config: DbhConfig,
     thickness_m: float | None = None,
+    viewpoints: np.ndarray | None = None,
 ) -> TreeSlices:
-    """Points of each box between breast height - h/2 and + h/2 (h = ``thickness_m`` or the config's)."""
+    """Points of each box between breast height - h/2 and + h/2 (h = ``thickness_m`` or the config's).
+
+    ``viewpoints (N, 3)``, optional: the sensor position each point was measured from (m); kept with the
+    slice points so the fit can model the range noise along each ray.
+    """
     thickness = config.slice_thickness_m if thickness_m is None else thickness_m
     points = np.asarray(points, float)
+    if viewpoints is not None:
+        viewpoints = np.asarray(viewpoints, float)
+        if viewpoints.shape != points.shape:
+            raise InputError(f"viewpoints must have the points' shape {points.shape}, got {viewpoints.shape}")
     T = len(boxes)
     tree_ids = np.array([b.tree_id for b in boxes], np.int64)
     centers = np.array([b.center_xy for b in boxes], float).reshape(T, 2)
@@ -144,7 +155,8 @@ def select_slices(
         hag = ground.height_above_ground(points)
         near = np.abs(hag - config.breast_height_m) <= thickness / 2.0 + SELECTION_MARGIN_M
         points = points[near]
-    chunks_points, chunks_index = [], []
+        viewpoints = None if viewpoints is None else viewpoints[near]
+    chunks_points, chunks_index, chunks_views = [], [], []
     if T and len(points):
         from scipy.spatial import cKDTree
 
@@ -174,9 +186,14 @@ def select_slices(
         if keep.any():
             chunks_points.append(candidate[keep])
             chunks_index.append(np.full(int(keep.sum()), t, np.int64))
+            if viewpoints is not None:
+                chunks_views.append(viewpoints[np.asarray(near_lists[t], np.int64)][keep])
     sel_points = np.concatenate(chunks_points) if chunks_points else np.zeros((0, 3))
     sel_index = np.concatenate(chunks_index) if chunks_index else np.zeros(0, np.int64)
-    return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason)
+    sel_views = None
+    if viewpoints is not None:
+        sel_views = np.concatenate(chunks_views) if chunks_views else np.zeros((0, 3))
+    return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason, sel_views)
 
 
 def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str, rms: np.ndarray | None = None,
@@ -263,6 +280,7 @@ def fit_slices(
     dz = slices.points[:, 2] - slices.breast_z[slices.tree_index] if len(slices.points) else np.zeros(0)
     inside = np.abs(dz) <= h / 2.0
     pts, tidx, dz = slices.points[inside], slices.tree_index[inside], dz[inside]
+    views = None if slices.viewpoints is None else slices.viewpoints[inside]
     nrm = normals[inside] if needs_normals else None
     n_points = np.bincount(tidx, minlength=T)
     continuous = None
@@ -314,6 +332,9 @@ def fit_slices(
         N = None
         if nrm is not None:
             N = np.where(mask[..., None], nrm[rows][np.maximum(index, 0)], 0.0)
+        V = None
+        if views is not None:
+            V = np.where(mask[..., None], views[rows][np.maximum(index, 0)], P)
         try:
             fit = fit_cylinder_batch(
                 P,
@@ -331,6 +352,11 @@ def fit_slices(
                 rng=rng,
                 score_mask=score_mask,
                 restart_from_normals=True,
+                max_tilt_deg=config.max_tilt_deg,
+                noise_correction=config.noise_correction,
+                viewpoints=V,
+                noise_sigma=config.range_noise_m,
+                min_gap_deg=config.noise_min_gap_deg,
             )
             too_tilted = fit.ok & (fit.axis[:, 2] < np.cos(np.radians(config.max_tilt_deg)))
             if too_tilted.any():
@@ -414,8 +440,12 @@ def estimate_trees(
     ground: GroundModel,
     config: DbhConfig | None = None,
     on_progress: ProgressCallback | None = None,
+    viewpoints: np.ndarray | None = None,
 ) -> list[TreeDbh]:
-    """DBH of every box's tree in a map ``points (N, 3)`` over ``ground``; one result per box, in order."""
+    """DBH of every box's tree in a map ``points (N, 3)`` over ``ground``; one result per box, in order.
+
+    ``viewpoints (N, 3)``, optional: each point's sensor position (m), for the range-noise model of the fit.
+    """
     config = config or DbhConfig()
-    slices = select_slices(points, boxes, ground, config)
+    slices = select_slices(points, boxes, ground, config, viewpoints=viewpoints)
     return fit_slices(slices, config, on_progress=on_progress)

@@ -482,22 +482,8 @@ def fit_cylinders_nls(
     cost, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, N, normals_weight)
     eye = np.eye(5)
 
-    def jacobian(a, w, wa, rho):
-        """J (B, 5, M): the derivatives of the point residuals in the chart at ``a``."""
-        e1, e2 = orthonormal_frames(a)
-        inv = m / rho
-        we1 = _dot(w, e1) * inv
-        we2 = _dot(w, e2) * inv
-        J = np.empty((len(a), 5, rho.shape[1]))
-        J[:, 0] = -wa * we1
-        J[:, 1] = -wa * we2
-        J[:, 2] = -we1
-        J[:, 3] = -we2
-        J[:, 4] = -m
-        return J, e1, e2
-
     for _ in range(iterations):
-        J, e1, e2 = jacobian(a, w, wa, rho)
+        J, e1, e2 = _cylinder_jacobian(m, a, w, wa, rho)
         H = J @ np.swapaxes(J, 1, 2)
         g = (J @ d[..., None])[..., 0]
         if N is not None:
@@ -537,16 +523,239 @@ def fit_cylinders_nls(
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_along = (_dot(P - c.T[:, :, None], a) * m).sum(1) / n
     c = c + np.nan_to_num(mean_along)[:, None] * a
-    _, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, None, normals_weight)
-    J, _, _ = jacobian(a, w, wa, rho)
-    H = J @ np.swapaxes(J, 1, 2) + 1e-18 * eye
+    rms, radius_sigma, covariance = _cylinder_statistics(P, m, a, c, r)
+    return a, c, np.abs(r), rms, radius_sigma, covariance
+
+
+def _cylinder_jacobian(m, a, w, wa, rho):
+    """J (B, 5, M): the derivatives of the point residuals in the chart at ``a``, and the chart's ``e1, e2``."""
+    e1, e2 = orthonormal_frames(a)
+    inv = m / rho
+    we1 = _dot(w, e1) * inv
+    we2 = _dot(w, e2) * inv
+    J = np.empty((len(a), 5, rho.shape[1]))
+    J[:, 0] = -wa * we1
+    J[:, 1] = -wa * we2
+    J[:, 2] = -we1
+    J[:, 3] = -we2
+    J[:, 4] = -m
+    return J, e1, e2
+
+
+def _cylinder_statistics(P, m, a, c, r):
+    """RMS residual (B,), radius standard error (B,) and chart covariance ``s^2 (J^T J)^-1`` (B, 5, 5); ``P`` channel-first."""
+    n = m.sum(axis=1)
+    _, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, None, 1.0)
+    J, _, _ = _cylinder_jacobian(m, a, w, wa, rho)
+    H = J @ np.swapaxes(J, 1, 2) + 1e-18 * np.eye(5)
     with np.errstate(invalid="ignore", divide="ignore"):
         sq = (d * d).sum(1)
         rms = np.sqrt(sq / n)
         s2 = sq / np.maximum(n - 5, 1)
     covariance = s2[:, None, None] * _safe_inverse(H)
-    radius_sigma = np.sqrt(np.maximum(covariance[:, 4, 4], 0.0))
-    return a, c, np.abs(r), rms, radius_sigma, covariance
+    return rms, np.sqrt(np.maximum(covariance[:, 4, 4], 0.0)), covariance
+
+
+# ---------------------------------------------------------------- range noise along the rays
+
+GAUSS_HERMITE_STEP = np.sqrt(3.0)
+"""Nodes 0, +-sqrt(3) sigma (weights 2/3, 1/6, 1/6): exact Gaussian expectations of polynomials up to degree 5."""
+SINGLE_ARC_GAP_RATIO = 2.0
+"""Without viewpoints, a set is one arc (seen from one range of sides) when its largest angular gap is this many times its next."""
+MAX_NOISE_RADIUS_RATIO = 0.4
+"""The correction is a second-order expansion in sigma / r: sets noisier than this (thin stems) keep the geometric fit."""
+DEBIAS_ITERATIONS = 4
+"""Gauss-Newton iterations of the corrected score (``debias_cylinders``) from the geometric fit."""
+
+
+def ray_noise_factors(points: np.ndarray, mask: np.ndarray, viewpoints: np.ndarray) -> np.ndarray:
+    """Unit noise directions (1, B, M, 3) of padded points seen from ``viewpoints (B, M, 3)``: along each ray."""
+    los = np.where(mask[..., None], points - viewpoints, 0.0)
+    norm = np.linalg.norm(los, axis=-1, keepdims=True)
+    return np.where(norm > 1e-9, los / np.maximum(norm, 1e-9), 0.0)[None]
+
+
+def arc_noise_factors(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray,
+                      min_gap: float = 0.0) -> np.ndarray:
+    """Square-root factors (2, B, M, 3) of each point's unit range-noise covariance when the viewpoints are unknown.
+
+    A lidar sees a stem's surface from viewers facing it; a far viewer at azimuth w (about the axis) sees the
+    half circle |u - w| < 90 deg. So the arc a set covers (360 deg minus its largest angular gap) tells from which
+    azimuths it was seen: [start + 90, end - 90] when it covers more than 180 deg, its mid-angle otherwise. Each
+    point's noise covariance is the mean of v(w) v(w)^T over the viewers that see it, weighted by cos(u - w)
+    (the density of returns a viewer puts on the surface), v(w) the horizontal unit vector toward viewer w.
+    Exact for one far viewer; an approximation for a stem seen from several sides, where the bias is small.
+    Sets whose largest gap is narrower than ``min_gap`` (radians) or than ``SINGLE_ARC_GAP_RATIO`` times their
+    next gap (seen nearly all around, or from opposite sides: viewers this model cannot place) get zero
+    factors: no correction.
+    """
+    axis = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
+    e1, e2 = orthonormal_frames(axis)
+    w = points - np.nan_to_num(center)[:, None, :]
+    u = np.arctan2(np.einsum("bmi,bi->bm", w, e2), np.einsum("bmi,bi->bm", w, e1))
+    # the arc: the complement of the largest gap between consecutive angles (masked points only)
+    sorted_u = np.sort(np.where(mask, u, np.inf), axis=1)
+    n = mask.sum(axis=1)
+    rows = np.arange(len(u))
+    first = sorted_u[:, 0]
+    last = sorted_u[rows, np.maximum(n - 1, 0)]
+    with np.errstate(invalid="ignore"):
+        gaps = np.diff(sorted_u, axis=1)
+    gaps = np.where(np.isfinite(gaps), gaps, -np.inf)
+    inner = np.argmax(gaps, axis=1)
+    inner_gap = gaps[rows, inner] if gaps.shape[1] else np.full(len(u), -np.inf)
+    wrap_gap = 2 * np.pi - (last - first)
+    use_wrap = wrap_gap >= inner_gap
+    start = np.where(use_wrap, first, sorted_u[rows, np.minimum(inner + 1, u.shape[1] - 1)])
+    span = 2 * np.pi - np.where(use_wrap, wrap_gap, inner_gap)
+    # one arc: its largest gap is at least twice the next (two opposite views leave two similar gaps at the flanks)
+    all_gaps = np.concatenate([gaps, wrap_gap[:, None]], axis=1)
+    second_gap = -np.partition(-all_gaps, 1, axis=1)[:, 1] if all_gaps.shape[1] > 1 else np.zeros(len(u))
+    single_arc = (2 * np.pi - span >= min_gap) & (2 * np.pi - span >= SINGLE_ARC_GAP_RATIO * second_gap)
+    # viewer azimuths relative to the arc's start: a point at x = u - start sees the viewers alpha = w - u
+    w_lo = np.where(span > np.pi, 0.5 * np.pi, 0.5 * span)
+    w_hi = np.where(span > np.pi, span - 0.5 * np.pi, 0.5 * span)
+    x = np.mod(u - start[:, None], 2 * np.pi)
+    a1 = np.clip(w_lo[:, None] - x, -0.5 * np.pi, 0.5 * np.pi)
+    a2 = np.clip(w_hi[:, None] - x, -0.5 * np.pi, 0.5 * np.pi)
+    mid = 0.5 * (a1 + a2)
+    wide = (a2 - a1) > 1e-3
+    s1, s2 = np.sin(a1), np.sin(a2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(wide, s2 - s1, 1.0)
+        crr = np.where(wide, (s2 - s2**3 / 3 - s1 + s1**3 / 3) / z, np.cos(mid) ** 2)
+        ctt = np.where(wide, (s2**3 - s1**3) / 3 / z, np.sin(mid) ** 2)
+        crt = np.where(wide, (np.cos(a1) ** 3 - np.cos(a2) ** 3) / 3 / z, np.sin(mid) * np.cos(mid))
+    # eigen-decomposition of [[crr, crt], [crt, ctt]] in the (radial, tangential) basis
+    half_sum, half_diff = 0.5 * (crr + ctt), 0.5 * (crr - ctt)
+    root = np.hypot(half_diff, crt)
+    beta = 0.5 * np.arctan2(2 * crt, crr - ctt)
+    big, small = np.sqrt(np.maximum(half_sum + root, 0.0)), np.sqrt(np.maximum(half_sum - root, 0.0))
+    radial = np.cos(u)[..., None] * e1[:, None, :] + np.sin(u)[..., None] * e2[:, None, :]
+    tangential = -np.sin(u)[..., None] * e1[:, None, :] + np.cos(u)[..., None] * e2[:, None, :]
+    cb, sb = np.cos(beta)[..., None], np.sin(beta)[..., None]
+    f1 = big[..., None] * (cb * radial + sb * tangential)
+    f2 = small[..., None] * (-sb * radial + cb * tangential)
+    keep = mask[..., None] & single_arc[:, None, None]
+    return np.stack([np.where(keep, f1, 0.0), np.where(keep, f2, 0.0)])
+
+
+def _score_and_bias(P, m, a, c, r, factors):
+    """The geometric fit's score ``J d`` (B, 5) and its second-order noise expectation (B, 5) at unit noise.
+
+    ``E[d J] - d J`` over Gaussian noise with covariance ``sum_k f_k f_k^T`` (``factors (K, 3, B, M)``,
+    channel-first) at every point, by Gauss-Hermite quadrature along each factor.
+    """
+    _, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, None, 1.0)
+    J, _, _ = _cylinder_jacobian(m, a, w, wa, rho)
+    f0 = J * d[:, None, :]
+    expected = np.zeros_like(f0)
+    for f in factors:
+        for sign in (1.0, -1.0):
+            _, wk, wak, rhok, dk = _cylinder_cost(P + sign * GAUSS_HERMITE_STEP * f, m, a, c, r, None, 1.0)
+            Jk, _, _ = _cylinder_jacobian(m, a, wk, wak, rhok)
+            expected += (Jk * dk[:, None, :] - f0) / 6.0
+    return f0.sum(2), expected.sum(2), J
+
+
+def truncated_variance_ratio(c: np.ndarray) -> np.ndarray:
+    """Var(X | |X| < c s) / s^2 for a centred Gaussian X of standard deviation s: ``1 - 2 c phi(c) / (2 Phi(c) - 1)``."""
+    from scipy.special import ndtr
+
+    c = np.maximum(np.asarray(c, float), 1e-6)
+    inside = 2.0 * ndtr(c) - 1.0
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        ratio = 1.0 - 2.0 * c * np.exp(-0.5 * c * c) / np.sqrt(2.0 * np.pi) / inside
+    return np.where(c < 1e-2, c * c / 3.0, np.clip(np.nan_to_num(ratio, nan=1.0), 0.0, 1.0))
+
+
+def estimate_range_noise(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
+                         factors: np.ndarray, window: float) -> np.ndarray:
+    """Range noise sigma (B,) of each set from its residuals about a fitted cylinder, metres.
+
+    A point's radial residual has the variance ``sigma^2 |F_i^T n_i|^2`` (``factors (K, B, M, 3)``, unit-sigma
+    square-root factors of its noise covariance, ``n_i`` the surface normal), and the set holds only points
+    with ``|d| < window`` (RANSAC's eps, about sigma on a mobile lidar): sigma solves
+    ``sum d_i^2 = sum sigma^2 |F_i^T n_i|^2 truncated_variance_ratio(window / (sigma |F_i^T n_i|))`` (bisection).
+    """
+    m = mask.astype(float)
+    P = np.moveaxis(np.where(mask[..., None], points, 0.0), -1, 0)
+    a = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
+    _, w, wa, rho, d = _cylinder_cost(P, m, a, np.nan_to_num(center), np.nan_to_num(radius), None, 1.0)
+    normal = (w - wa[None] * a.T[:, :, None]) / rho[None]
+    seen = sum(((np.moveaxis(f, -1, 0) * normal).sum(0)) ** 2 for f in factors) * m
+    target = (d * d * m).sum(1)
+    lo, hi = np.full(len(d), np.log(1e-4)), np.full(len(d), np.log(0.5))
+    for _ in range(20):  # the truncated variance grows with sigma (20 halvings of log(5000): 1e-5 relative)
+        mid = 0.5 * (lo + hi)
+        s2 = np.exp(2 * mid)[:, None] * seen
+        model = (s2 * truncated_variance_ratio(window / np.sqrt(np.maximum(s2, 1e-30))) * m).sum(1)
+        lo, hi = np.where(model < target, mid, lo), np.where(model < target, hi, mid)
+    return np.exp(0.5 * (lo + hi))
+
+
+def debias_cylinders(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
+                     factors: np.ndarray, noise_sigma: float | np.ndarray, iterations: int = DEBIAS_ITERATIONS):
+    """Remove the second-order bias of geometric cylinder fits under anisotropic (range) noise.
+
+    The geometric fit solves ``sum_i d_i grad d_i = 0`` (``d_i`` the radial residual). With noise along a
+    direction that is not the surface normal (a lidar's range noise near a stem's silhouette runs almost
+    tangentially) ``E[d_i grad d_i] != 0`` at the true cylinder: a tangential displacement moves a point
+    outwards by ``delta^2 / (2 r)``, and the tangential-radial coupling pulls the centre toward the viewer;
+    on a half arc, whose centre and radius are correlated, the radius comes out about ``2 sigma^2 / r`` small.
+    This solves the corrected score ``sum_i (d_i grad d_i - b_i) = 0`` (``b_i`` that expectation, by
+    Gauss-Hermite quadrature along the noise factors) by Gauss-Newton from the geometric fit.
+
+    ``factors (K, B, M, 3)``: unit-sigma square-root factors of each point's noise covariance
+    (``ray_noise_factors``, ``arc_noise_factors``); ``noise_sigma`` (m, scalar or (B,)). Returns
+    ``axis, center, radius``; a set whose radius moves by more than 2 sigma (the iteration did not settle),
+    or whose sigma exceeds ``MAX_NOISE_RADIUS_RATIO`` r, keeps its input.
+    """
+    m = mask.astype(float)
+    P = np.moveaxis(np.where(mask[..., None], points, 0.0), -1, 0)
+    a = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    c, r = np.nan_to_num(center).copy(), np.nan_to_num(radius).copy()
+    sigma = np.nan_to_num(np.broadcast_to(np.asarray(noise_sigma, float), (len(a),)))
+    F = np.moveaxis(factors, -1, 1) * sigma[None, None, :, None]  # (K, 3, B, M)
+    a0, c0, r0 = a.copy(), c.copy(), r.copy()
+    for _ in range(iterations):
+        g, bias, J = _score_and_bias(P, m, a, c, r, F)
+        H = J @ np.swapaxes(J, 1, 2) + 1e-12 * np.eye(5)
+        step = np.nan_to_num(-(_safe_inverse(H) @ (g - bias)[..., None])[..., 0])
+        e1, e2 = orthonormal_frames(a)
+        a = a + step[:, :1] * e1 + step[:, 1:2] * e2
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        c = c + step[:, 2:3] * e1 + step[:, 3:4] * e2
+        r = r + step[:, 4]
+    settled = np.isfinite(r) & (np.abs(r - r0) <= np.maximum(2.0 * sigma, 1e-4)) & (r > 0) & (sigma <= MAX_NOISE_RADIUS_RATIO * r0)
+    a = np.where(settled[:, None], a, a0)
+    c = np.where(settled[:, None], c, c0)
+    r = np.where(settled, r, r0)
+    return a * np.where(a[:, 2:3] < 0, -1.0, 1.0), c, r
+
+
+def _correct_range_noise(local, inliers, axis, center, radius, stats, eps, viewpoints, noise_sigma, min_gap_deg):
+    """``debias_cylinders`` on the sets it applies to (all with ``viewpoints``, else the one-arc sets), with the
+    noise estimated (``noise_sigma`` None) or given; returns axis, center, radius and the refreshed statistics."""
+    if viewpoints is not None:
+        factors = ray_noise_factors(local, inliers, viewpoints)
+    else:
+        factors = arc_noise_factors(local, inliers, axis, center, min_gap=np.radians(min_gap_deg))
+    active = np.nonzero(factors.any(axis=(0, 2, 3)))[0]
+    axis, center, radius = axis.copy(), center.copy(), radius.copy()
+    rms, radius_sigma, covariance = (x.copy() for x in stats)
+    if len(active) == 0:
+        return axis, center, radius, rms, radius_sigma, covariance
+    pts, use, f = local[active], inliers[active], factors[:, active]
+    sigma = noise_sigma
+    if sigma is None:
+        sigma = estimate_range_noise(pts, use, axis[active], center[active], radius[active], f, eps)
+    a, c, r = debias_cylinders(pts, use, axis[active], center[active], radius[active], f, sigma)
+    axis[active], center[active], radius[active] = a, c, r
+    rms[active], radius_sigma[active], covariance[active] = _cylinder_statistics(
+        np.moveaxis(np.where(use[..., None], pts, 0.0), -1, 0), use.astype(float), a, c, r)
+    return axis, center, radius, rms, radius_sigma, covariance
 
 
 def shell_thickness(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
@@ -609,6 +818,11 @@ def fit_cylinder_batch(
     rng: np.random.Generator | None = None,
     score_mask: np.ndarray | None = None,
     restart_from_normals: bool = False,
+    max_tilt_deg: float = 90.0,
+    noise_correction: bool = False,
+    viewpoints: np.ndarray | None = None,
+    noise_sigma: float | None = None,
+    min_gap_deg: float = 60.0,
 ) -> CylinderBatch:
     """The paper's per-slice pipeline on B padded sub-slices ``points (B, M, 3)``.
 
@@ -622,7 +836,14 @@ def fit_cylinder_batch(
     ``RETRY_SHARE`` of its set is refitted from the A_LLS axis (normals computed
     for those sets when none are given), and the cylinder with clearly more
     inliers is kept: a vertical first guess on a tall, tilted set seen over a
-    short arc otherwise converges to a thin wrong cylinder through a band.
+    short arc otherwise converges to a thin wrong cylinder through a band. A
+    restart whose axis leans more than ``max_tilt_deg`` from the vertical is
+    not kept (the caller would reject it as a branch). With ``noise_correction``
+    the C_NLS / C_NLSN cylinders are refitted by ``debias_cylinders`` for range
+    noise along the rays: from ``viewpoints (B, M, 3)`` (each point's sensor
+    position) when given, else on the one-arc sets (``arc_noise_factors`` with
+    ``min_gap_deg``); ``noise_sigma`` (m) or, when None, the noise estimated
+    from the inliers (``estimate_range_noise``).
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     B = len(points)
@@ -696,6 +917,11 @@ def fit_cylinder_batch(
                 normals_weight=normals_weight,
                 iterations=max(3, nls_iterations // 2),
             )
+        if noise_correction:
+            # the range noise runs along the rays, not along the normals: remove the bias that leaves
+            views = None if viewpoints is None else viewpoints - origin[:, None, :]
+            axis, center3, radius, rms, radius_sigma, covariance = _correct_range_noise(
+                local, inliers, axis, center3, radius, (rms, radius_sigma, covariance), eps, views, noise_sigma, min_gap_deg)
         center3 = center3 + origin
     ok = ok & np.isfinite(radius) & (radius > 0) & (radius <= max_radius) & np.isfinite(rms)
     # a trunk is opaque: a cylinder with many points well inside it is a crown's or a whorl's envelope
@@ -738,8 +964,14 @@ def fit_cylinder_batch(
         second = fit_cylinder_batch(points[idx], mask[idx], sub_normals, axis_method="A_LLS", cylinder_method=cylinder_method,
                                     circle_method=circle_method, eps=eps, ransac_iterations=ransac_iterations,
                                     nls_iterations=nls_iterations, normals_weight=normals_weight, min_points=min_points,
-                                    max_radius=max_radius, rng=rng, score_mask=None if score_mask is None else score_mask[idx])
-        better = second.ok & (~ok[idx] | (second.n_used > 1.05 * n_used[idx] + 2))
+                                    max_radius=max_radius, rng=rng, score_mask=None if score_mask is None else score_mask[idx],
+                                    noise_correction=noise_correction, viewpoints=None if viewpoints is None else viewpoints[idx],
+                                    noise_sigma=noise_sigma, min_gap_deg=min_gap_deg)
+        # a restart leaning beyond max_tilt_deg is not kept: it would replace an upright cylinder that fit_slices then
+        # rejects as too tilted (on smeared or doubled stems, a tilted cylinder through a thin slab explains more points)
+        with np.errstate(invalid="ignore"):
+            upright = second.axis[:, 2] >= np.cos(np.radians(max_tilt_deg))
+        better = second.ok & upright & (~ok[idx] | (second.n_used > 1.05 * n_used[idx] + 2))
         if np.any(better):
             take = idx[better]
             fields = {}

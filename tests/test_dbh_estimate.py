@@ -141,3 +141,19 @@ def test_configs_dbh_yaml_spells_out_the_defaults():
     data = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs" / "dbh.yaml").read_text())
     assert DbhConfig.model_validate(data["dbh"]) == DbhConfig()
     assert set(data["dbh"]) == set(DbhConfig.model_fields)
+
+
+def test_viewpoints_travel_with_their_points_and_must_match_them(rng):
+    """Per-point sensor positions reach the fit (a one-sided stem, noise along the rays) or are refused."""
+    from test_dbh_fit import ray_cast_cylinder
+
+    from treeslam.errors import InputError
+
+    points, views = ray_cast_cylinder(rng, 1, 0.15, 0.01, n=3000)
+    points, views = points[0] + [0.0, 0.0, 1.3], views[0] + [0.0, 0.0, 1.3]
+    box = [TreeBox(1, -0.5, -0.5, -1.0, 0.5, 0.5, 3.0)]
+    ground = GroundModel.flat_ground(0.0)
+    with_rays = estimate_trees(points, box, ground, DbhConfig(range_noise_m=0.01), viewpoints=views)[0]
+    assert with_rays.status == "ok" and abs(with_rays.dbh_m - 0.30) < 0.004
+    with pytest.raises(InputError):
+        estimate_trees(points, box, ground, DbhConfig(), viewpoints=views[:-1])

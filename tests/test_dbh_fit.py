@@ -203,3 +203,69 @@ def test_a_lls_axis_recovers_the_tilt_that_a_n_ignores(rng):
     assert np.degrees(np.arccos(abs(lls.axis[0] @ true_axis))) < 2.0
     assert np.allclose(vertical.axis[0], [0, 0, 1])
     assert abs(2 * lls.radius[0] - 0.4) < 0.003
+
+
+def ray_cast_cylinder(rng, n_sets, radius, sigma, n=600, distance=6.0):
+    """Vertical cylinders (axis through the origin) hit by horizontal rays from a sensor ``distance`` m away on -x,
+    range noise along each ray: points (n_sets, n, 3) and the sensor position of every point."""
+    sensor = np.array([-distance, 0.0])
+    half = np.arcsin(radius / distance)
+    azimuth = rng.uniform(-half, half, (n_sets, n)) * 0.999
+    dirs = np.stack([np.cos(azimuth), np.sin(azimuth)], axis=-1)
+    b = dirs @ sensor
+    hit = -b - np.sqrt(b * b - (sensor @ sensor - radius**2))
+    xy = sensor + dirs * (hit + rng.normal(0.0, sigma, hit.shape))[..., None]
+    points = np.concatenate([xy, rng.uniform(-0.3, 0.3, (n_sets, n, 1))], axis=-1)
+    views = np.broadcast_to(np.array([-distance, 0.0, 0.0]), points.shape)
+    return points, views
+
+
+def test_range_noise_along_the_rays_thins_a_half_arc_and_the_correction_removes_it(rng):
+    """Noise along the rays (tangential at the silhouette) makes the geometric fit of a half arc about 2 sigma^2 / r
+    thin (-1.5 mm at r 15 cm, sigma 1 cm); the corrected score removes it, with the rays or from the arc alone."""
+    radius, sigma = 0.15, 0.01
+    points, views = ray_cast_cylinder(rng, 40, radius, sigma)
+    mask = np.ones(points.shape[:2], bool)
+    common = dict(cylinder_method="C_NLS", eps=0.03, nls_iterations=20)
+    plain = fit_cylinder_batch(points, mask, None, rng=np.random.default_rng(1), **common)
+    rays = fit_cylinder_batch(points, mask, None, rng=np.random.default_rng(1), noise_correction=True, viewpoints=views,
+                              noise_sigma=sigma, **common)
+    arc = fit_cylinder_batch(points, mask, None, rng=np.random.default_rng(1), noise_correction=True, **common)
+    assert plain.ok.all() and rays.ok.all() and arc.ok.all()
+    assert -2.2e-3 < np.mean(plain.radius - radius) < -0.9e-3
+    assert abs(np.mean(rays.radius - radius)) < 0.4e-3
+    assert abs(np.mean(arc.radius - radius)) < 0.4e-3
+    # the correction moves each fit by about the bias, not by its noise
+    assert np.std(rays.radius - plain.radius) < 0.5e-3
+
+
+def test_arc_noise_factors_are_the_rays_of_a_one_sided_arc_and_vanish_all_around(rng):
+    from dbh.fit import arc_noise_factors, ray_noise_factors
+
+    points, views = ray_cast_cylinder(rng, 1, 0.15, 0.0, n=400, distance=50.0)
+    mask = np.ones(points.shape[:2], bool)
+    vertical, origin = np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3))
+    arc = arc_noise_factors(points, mask, vertical, origin, min_gap=np.radians(60))
+    ray = ray_noise_factors(points, mask, views)
+    cov_arc = np.einsum("kbmi,kbmj->bmij", arc, arc)
+    cov_ray = np.einsum("kbmi,kbmj->bmij", ray, ray)
+    assert np.abs(cov_arc - cov_ray).max() < 0.03
+    # a stem seen all around, or from two opposite sides (two similar gaps at the flanks): no arc, no correction
+    theta = rng.uniform(0, 2 * np.pi, 400)
+    ring = np.column_stack([0.15 * np.cos(theta), 0.15 * np.sin(theta), np.zeros(400)])[None]
+    assert not arc_noise_factors(ring, mask, vertical, origin, min_gap=np.radians(60)).any()
+    both = np.concatenate([points[:, :200], points[:, :200] * np.array([-1.0, 1.0, 1.0])], axis=1)
+    assert not arc_noise_factors(both, mask, vertical, origin, min_gap=np.radians(60)).any()
+
+
+def test_range_noise_is_estimated_from_residuals_truncated_at_eps(rng):
+    from dbh.fit import estimate_range_noise, ray_noise_factors
+
+    points, views = ray_cast_cylinder(rng, 20, 0.15, 0.02, n=1000)
+    radial = np.linalg.norm(points[..., :2], axis=-1) - 0.15
+    kept = np.abs(radial) < 0.02  # what RANSAC with eps = sigma keeps around the true cylinder
+    factors = ray_noise_factors(points, kept, views)
+    sigma = estimate_range_noise(points, kept, np.tile([0.0, 0.0, 1.0], (20, 1)), np.zeros((20, 3)), np.full(20, 0.15),
+                                 factors, 0.02)
+    assert np.median(sigma) == pytest.approx(0.02, rel=0.1)
+    assert np.sqrt(np.mean(radial[kept] ** 2)) < 0.7 * 0.02  # the truncated residuals alone would say much less
