@@ -6,7 +6,11 @@ ROS 2 CDR at real time (10 Hz lidar, 200 Hz IMU, 50 Hz odometry) while
 at ``--qps`` per client. The service starts from a state folder holding the
 site's true tree list (so every query has real work), which is what a
 restarted service serves. A bare Zenoh queryable replying the same bytes is
-measured in the same run as the peer (the floor of Zenoh + Python).
+measured in the same run as the peer (the floor of Zenoh + Python). The client
+sessions are opened before the drive starts, so the queries overlap all of it;
+the CPU that the pipeline child, the service and this process (clients and
+feeder) used during the drive is printed, with the child's CPU per scan (what
+10 Hz needs of a core, against what it got).
 
     nice -n 10 .venv/bin/python bench/service_load.py              # 50 clients x 20 q/s, 10 s drive
     nice -n 10 .venv/bin/python bench/service_load.py --clients 10 --duration 5
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -60,12 +65,18 @@ def _truth_trees(site: str):
     ]
 
 
-def _query_clients(port: int, prefix: str, n_clients: int, qps: float, seconds: float, extent: np.ndarray, selector_fn=None):
-    """n sessions x qps queries/s for ``seconds``; returns latencies (s), errors, timeouts."""
+def _open_clients(port: int, n_clients: int) -> list:
+    """n client sessions connected to ``port`` (opened before the drive: on a loaded machine this takes seconds)."""
     from service.session import loopback_session, open_session
 
     sessions = [open_session(loopback_session(connect=[port])) for _ in range(n_clients)]
     time.sleep(1.0)
+    return sessions
+
+
+def _query_clients(sessions: list, prefix: str, qps: float, seconds: float, extent: np.ndarray):
+    """Each session asks qps queries/s for ``seconds``, then is closed; returns latencies (s), errors, timeouts."""
+    n_clients = len(sessions)
     latencies: list[float] = []
     errors = [0]
     timeouts = [0]
@@ -108,6 +119,21 @@ def _query_clients(port: int, prefix: str, n_clients: int, qps: float, seconds: 
     for s in sessions:
         s.close()
     return np.array(latencies), errors[0], timeouts[0]
+
+
+def _cpu_seconds(pid: int | None) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; NaN when it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, TypeError, ValueError, IndexError):
+        return float("nan")
+
+
+def _status(session, prefix: str) -> dict:
+    replies = list(session.get(f"{prefix}/status", timeout=5.0))
+    return json.loads(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok is not None else {}
 
 
 def _figures(name: str, lat: np.ndarray, sent: int, errors: int, timeouts: int) -> dict:
@@ -180,16 +206,25 @@ def main() -> int:
                         time.sleep(delay)
                     feeder_session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
+            deadline = time.monotonic() + 30.0  # a loaded machine starts the service late: wait for its alive token
+            while time.monotonic() < deadline and not list(feeder_session.liveliness().get(f"{prefix}/alive", timeout=2.0)):
+                time.sleep(0.2)
+            time.sleep(0.5)  # the token is declared last: the subscriptions have reached this session by now
+            child_pid = (_status(feeder_session, prefix).get("pipeline_process") or {}).get("pid")
+            clients = _open_clients(port, args.clients)  # before the drive, so that the queries overlap all of it
+            pids = {"pipeline child": child_pid, "service (Zenoh, queries, worker)": service.pid, "this bench (clients, feeder)": os.getpid()}
+            cpu0, wall0, load0 = {k: _cpu_seconds(p) for k, p in pids.items()}, time.monotonic(), os.getloadavg()[0]
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
             if args.clients:
-                lat, errors, timeouts = _query_clients(port, prefix, args.clients, args.qps, args.duration, extent)
+                lat, errors, timeouts = _query_clients(clients, prefix, args.qps, args.duration, extent)
             else:  # ingest alone, for comparison
                 lat, errors, timeouts = np.zeros(0), 0, 0
             feeder.join(timeout=args.duration + 30)
-            time.sleep(2.0)
-            replies = list(feeder_session.get(f"{prefix}/status", timeout=5.0))
-            status = json.loads(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok is not None else {}
+            time.sleep(2.0)  # the last scans drain
+            cpu = {k: _cpu_seconds(p) - cpu0[k] for k, p in pids.items()}
+            wall, load1 = time.monotonic() - wall0, os.getloadavg()[0]
+            status = _status(feeder_session, prefix)
             feeder_session.close()
         finally:
             service.send_signal(signal.SIGTERM)
@@ -206,7 +241,7 @@ def main() -> int:
         peer_prefix = "peer/bare"
         queryable = peer.declare_queryable(f"{peer_prefix}/trees/**", lambda q: q.reply(f"{peer_prefix}/trees", reply_bytes))
         peer_lat, peer_err, peer_to = (
-            _query_clients(peer_port, peer_prefix, args.clients, args.qps, args.peer_seconds, extent) if args.clients else (np.zeros(0), 0, 0)
+            _query_clients(_open_clients(peer_port, args.clients), peer_prefix, args.qps, args.peer_seconds, extent) if args.clients else (np.zeros(0), 0, 0)
         )
         queryable.undeclare()
         peer.close()
@@ -224,6 +259,10 @@ def main() -> int:
         f"handled={handled.get('lidar')}, dropped={status.get('dropped_scans')}, rejected={status.get('rejected')}, "
         f"worker busy {status.get('worker_busy_s')} s"
     )
+    handled_scans = max(int(handled.get("lidar") or 0), 1)
+    print(f"{'CPU during the drive':>22}: " + ", ".join(f"{k} {v / wall:.2f} cores" for k, v in cpu.items())
+          + f" over {wall:.1f} s; the child {1e3 * cpu['pipeline child'] / handled_scans:.1f} ms CPU per handled scan"
+          f" (10 Hz needs {cpu['pipeline child'] / handled_scans * 10:.2f} cores); load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
     ok = bool((service_fig["median_ms"] or not args.clients) and (not args.clients or (service_fig["median_ms"] < 10 and service_fig["p99_ms"] < 50)) and status.get("dropped_scans") == 0)
     print(f"{'targets':>22}: median < 10 ms, p99 < 50 ms, no dropped scans -> {'met' if ok else 'NOT met'}")
     return 0

@@ -97,14 +97,13 @@ def _neighbourhood_median(grid: np.ndarray, radius: int) -> np.ndarray:
         if (dy, dx) != (0, 0)
     ]
     stack = np.stack(shifts)
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            median = np.nanmedian(stack, axis=0)
-    complete = np.isfinite(stack).sum(axis=0) >= (5 * len(shifts)) // 6
-    return np.where(complete, median, np.nan)
+    # np.nanmedian's value, bit for bit, from one sort (NaN sorts last): the mean of the two middle finite values
+    ordered = np.sort(stack, axis=0)
+    valid = np.isfinite(stack).sum(axis=0)
+    lower = np.take_along_axis(ordered, np.maximum((valid - 1) // 2, 0)[None], axis=0)[0]
+    upper = np.take_along_axis(ordered, np.minimum(valid // 2, len(shifts) - 1)[None], axis=0)[0]
+    complete = valid >= (5 * len(shifts)) // 6
+    return np.where(complete, (lower + upper) / 2, np.nan)
 
 
 GROUND_LAYER_M = 0.10
@@ -114,8 +113,9 @@ GROUND_LAYER_M = 0.10
 def _cell_ground(points, flat_index, n_cells, z, percentile):
     """Per-cell low percentile of ``z`` and the median of the layer just above it (NaN for empty cells)."""
     z_span = float(np.ptp(z)) + 1.0
-    # one float sort key (cell, then z) is faster than a two-key lexsort
-    order = np.argsort(flat_index * z_span + (z - z.min()), kind="stable")
+    # one float sort key (cell, then z) is faster than a two-key lexsort; equal keys are the same cell and z (to
+    # within rounding), so an unstable (SIMD) sort gives the sorted cells and heights of a stable one
+    order = np.argsort(flat_index * z_span + (z - z.min()))
     sorted_cells = flat_index[order]
     sorted_z = z[order]
     counts = np.bincount(sorted_cells, minlength=n_cells)

@@ -28,8 +28,9 @@ class Frame:
     status: str = "ok"
     reason: str = ""
     detection_cloud_base: np.ndarray | None = None
-    """(M,3) float32 the deskewed cloud at the map resolution (``slam.map_voxel``) in the base frame,
-    for trunk detection; None for frames that do not add to the map (fallbacks, skipped map updates, icp mode)."""
+    """(M,3) float32 the deskewed cloud within ``slam.map_max_range``, one point per ``slam.map_voxel`` voxel of the
+    map frame (the first of the scan's points in it), in the base frame, for trunk detection; None for frames that
+    do not add to the map (fallbacks, skipped map updates, icp mode)."""
 
 
 @dataclass(frozen=True)

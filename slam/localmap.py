@@ -4,7 +4,9 @@
 radius of the vehicle (so its memory follows the area, not the drive time),
 turned into a small_gicp GICP target every few scans. ``VoxelMap`` is the output map: one point per
 ``voxel`` (2 cm = the paper's one point per 8 cm^3), kept in a hash of packed
-integer voxel keys, so its memory grows with the mapped area only.
+integer voxel keys, so its memory grows with the mapped area only. ``VoxelSet``
+is graph mode's coverage map: which 2 cm voxels are mapped (one bit each), so
+that each scan keeps only its new voxels for the rebuild from optimised poses.
 """
 
 from __future__ import annotations
@@ -63,23 +65,18 @@ class VoxelMap:
     map grows with the area for hours, and the queue never holds more than the tile (or 20k points).
     """
 
-    def __init__(self, voxel: float, merge_every_points: int = 20_000, exact_fresh: bool = False) -> None:
-        """``exact_fresh``: also skip voxels still queued, so that ``insert`` reports each new voxel exactly once
-        (graph mode's coverage map needs that; the output map does not, its merge drops repeats, and the check
-        costs about half an insert)."""
+    def __init__(self, voxel: float, merge_every_points: int = 20_000) -> None:
         self.voxel = voxel
         self.merge_every_points = merge_every_points
-        self.exact_fresh = exact_fresh
         self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tile -> (sorted int32 voxel keys inside it, points)
         self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
         self._pending_count: dict[int, int] = {}
-        self._pending_keys: dict[int, np.ndarray] = {}  # tile -> sorted int32 voxel keys of its queue
 
     def insert(self, points_world: np.ndarray) -> np.ndarray:
         """Add world-frame points (N,3); each voxel keeps the first point it received.
 
         Returns a boolean mask (N,) of the points that were queued: one per voxel the map did not hold yet
-        (with ``exact_fresh`` off, a voxel still queued from an earlier insert may be reported again)."""
+        (a voxel still queued from an earlier insert may be reported again; ``VoxelSet`` reports each once)."""
         fresh_mask = np.zeros(len(points_world), bool)
         if len(points_world) == 0:
             return fresh_mask
@@ -97,17 +94,13 @@ class VoxelMap:
             tile = int(tiles[start])
             tile_keys, tile_order = local[start:stop], order[start:stop]
             held = self._tiles.get(tile)
-            queued = self._pending_keys.get(tile) if self.exact_fresh else None
-            for known in (None if held is None else held[0], queued):  # voxels held or queued keep their first point
-                if known is not None and len(tile_keys):
-                    pos = np.searchsorted(known, tile_keys)
-                    fresh = known[np.minimum(pos, len(known) - 1)] != tile_keys
-                    tile_keys, tile_order = tile_keys[fresh], tile_order[fresh]
+            if held is not None:  # voxels the tile holds keep their first point
+                pos = np.searchsorted(held[0], tile_keys)
+                fresh = held[0][np.minimum(pos, len(held[0]) - 1)] != tile_keys
+                tile_keys, tile_order = tile_keys[fresh], tile_order[fresh]
             if len(tile_keys) == 0:
                 continue
             fresh_mask[tile_order] = True
-            if self.exact_fresh:
-                self._pending_keys[tile] = tile_keys if queued is None else np.insert(queued, np.searchsorted(queued, tile_keys), tile_keys)
             self._pending.setdefault(tile, []).append((tile_keys, points_world[tile_order]))
             count = self._pending_count.get(tile, 0) + len(tile_keys)
             self._pending_count[tile] = count
@@ -119,7 +112,6 @@ class VoxelMap:
         """Fold a tile's queued points in (none of their voxels is in the tile yet): a linear insertion into its sorted keys."""
         batches = self._pending.pop(tile, [])
         self._pending_count.pop(tile, None)
-        self._pending_keys.pop(tile, None)
         if not batches:
             return
         if len(batches) == 1:
@@ -163,6 +155,156 @@ class VoxelMap:
     def nbytes(self) -> int:
         merged = sum(k.nbytes + p.nbytes for k, p in self._tiles.values())
         return int(merged + 20 * sum(self._pending_count.values()))
+
+
+#: A ``VoxelSet`` block is 2**BLOCK_SHIFT voxels a side (8 x 2 cm = 16 cm), one bit per voxel (64 bytes).
+BLOCK_SHIFT = 3
+_BLOCK_AXIS_BITS = _KEY_BITS - BLOCK_SHIFT
+_LOCAL_VOXEL_BITS = 3 * BLOCK_SHIFT
+_BLOCK_BYTES = (1 << _LOCAL_VOXEL_BITS) // 8
+
+
+def _grown(buffer: np.ndarray, size: int) -> np.ndarray:
+    """``buffer`` if it holds ``size`` items, else a zero-padded copy at least twice as long (amortised growth)."""
+    if size <= len(buffer):
+        return buffer
+    grown = np.zeros(max(size, 2 * len(buffer)), buffer.dtype)
+    grown[: len(buffer)] = buffer
+    return grown
+
+
+class VoxelSet:
+    """Which voxels have been seen: one bit per voxel in 16 cm blocks, no points (graph mode's coverage map).
+
+    Blocks are found through a sorted array of their keys (a scan touches a few thousand blocks, so one
+    ``searchsorted`` of those), voxels are bits of the block's 64 bytes. An insert is one sort of the
+    batch's voxel keys plus vectorised gathers (no per-tile Python loop, no merge, no rehash) and one
+    insertion of the new block keys into the sorted index (a memmove of 16 bytes per block held).
+    Memory: 64 bytes per touched block plus 24 bytes of key and id, 2-3 bytes per voxel on a 2 cm
+    forest map (``VoxelMap``: 16).
+    """
+
+    def __init__(self, voxel: float) -> None:
+        self.voxel = voxel
+        self._block_keys = np.zeros(0, np.int64)  # sorted
+        self._block_ids = np.zeros(0, np.int64)  # the id (row of the bits) of each sorted key
+        self._keys_by_id = np.zeros(4096, np.int64)  # the first _n_blocks are used
+        self._bits = np.zeros(4096 * _BLOCK_BYTES, np.uint8)
+        self._n_blocks = 0
+        self._count = 0
+
+    def _voxel_keys(self, points: np.ndarray) -> np.ndarray:
+        """Block-major voxel keys (N,) int64: the block (18 bits per axis) above the voxel inside it (3 per axis)."""
+        idx = np.floor(points.T / self.voxel).astype(np.int64, order="C")  # (3,N): one contiguous row per axis
+        idx += _KEY_OFFSET
+        np.clip(idx, 0, (1 << _KEY_BITS) - 1, out=idx)
+        x, y, z = idx
+        inner = (1 << BLOCK_SHIFT) - 1
+        key = (x >> BLOCK_SHIFT) << (2 * _BLOCK_AXIS_BITS + _LOCAL_VOXEL_BITS)
+        key |= (y >> BLOCK_SHIFT) << (_BLOCK_AXIS_BITS + _LOCAL_VOXEL_BITS)
+        key |= (z >> BLOCK_SHIFT) << _LOCAL_VOXEL_BITS
+        key |= (x & inner) << (2 * BLOCK_SHIFT)
+        key |= (y & inner) << BLOCK_SHIFT
+        key |= z & inner
+        return key
+
+    def _block_rows(self, block_keys: np.ndarray) -> np.ndarray:
+        """Rows (ids) of sorted unique block keys, creating the blocks not held yet."""
+        pos = np.searchsorted(self._block_keys, block_keys)
+        known = np.zeros(len(block_keys), bool)
+        if len(self._block_keys):
+            known = self._block_keys[np.minimum(pos, len(self._block_keys) - 1)] == block_keys
+        rows = np.empty(len(block_keys), np.int64)
+        rows[known] = self._block_ids[pos[known]]
+        new = block_keys[~known]
+        if len(new):
+            ids = np.arange(self._n_blocks, self._n_blocks + len(new))
+            self._bits = _grown(self._bits, (self._n_blocks + len(new)) * _BLOCK_BYTES)
+            self._keys_by_id = _grown(self._keys_by_id, self._n_blocks + len(new))
+            self._keys_by_id[ids] = new
+            # one linear insertion per scan (a memmove of 16 bytes per block held: 1.6 MB at 4.7 M voxels)
+            self._block_keys = np.insert(self._block_keys, pos[~known], new)
+            self._block_ids = np.insert(self._block_ids, pos[~known], ids)
+            self._n_blocks += len(new)
+            rows[~known] = ids
+        return rows
+
+    def insert(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mark the voxels of world points (N,3) as seen.
+
+        Returns ``(first, fresh)``: ``first`` (M,) the index of the first point of each voxel of the batch,
+        in input order (a voxel downsample of the batch), and ``fresh`` (M,) bool, True for the voxels the
+        set did not hold before: each new voxel is reported exactly once."""
+        if len(points_world) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, bool)
+        keys = self._voxel_keys(np.asarray(points_world))
+        order = np.argsort(keys)  # one (SIMD) sort: grouped by block, then by voxel
+        keys = keys[order]
+        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        first = np.minimum.reduceat(order, starts)  # the first point of each voxel, as voxel_downsample keeps
+        keys = keys[starts]
+        block = keys >> _LOCAL_VOXEL_BITS
+        new_block = np.r_[True, block[1:] != block[:-1]]
+        rows = self._block_rows(block[new_block])[np.cumsum(new_block) - 1]
+        local = keys & ((1 << _LOCAL_VOXEL_BITS) - 1)
+        byte = rows * _BLOCK_BYTES + (local >> 3)
+        bit = np.left_shift(1, local & 7).astype(np.uint8)
+        fresh = (self._bits[byte] & bit) == 0
+        if fresh.any():
+            byte_f, bit_f = byte[fresh], bit[fresh]  # sorted by voxel key: voxels sharing a byte are neighbours
+            group = np.flatnonzero(np.r_[True, byte_f[1:] != byte_f[:-1]])
+            self._bits[byte_f[group]] |= np.bitwise_or.reduceat(bit_f, group)
+            self._count += int(fresh.sum())
+        picked = np.zeros(len(order), bool)  # back to input order without a second sort
+        picked[first] = True
+        is_fresh = np.zeros(len(order), bool)
+        is_fresh[first[fresh]] = True
+        first = np.flatnonzero(picked)
+        return first, is_fresh[first]
+
+    def points(self) -> np.ndarray:
+        """The centre of every voxel held, float32 (M,3) (the set keeps no points)."""
+        out = []
+        step = 32768  # blocks per chunk: 16 MB of unpacked bits at a time
+        for start in range(0, self._n_blocks, step):
+            stop = min(start + step, self._n_blocks)
+            unpacked = np.unpackbits(self._bits[start * _BLOCK_BYTES: stop * _BLOCK_BYTES].reshape(stop - start, -1), axis=1, bitorder="little")
+            row, local = np.nonzero(unpacked)
+            block_key = self._keys_by_id[start + row]
+            mask = (1 << _BLOCK_AXIS_BITS) - 1
+            block = np.stack([block_key >> (2 * _BLOCK_AXIS_BITS), (block_key >> _BLOCK_AXIS_BITS) & mask, block_key & mask], axis=1)
+            lmask = (1 << BLOCK_SHIFT) - 1
+            inner = np.stack([local >> (2 * BLOCK_SHIFT), (local >> BLOCK_SHIFT) & lmask, local & lmask], axis=1)
+            idx = (block << BLOCK_SHIFT) + inner - _KEY_OFFSET
+            out.append(((idx + 0.5) * self.voxel).astype(np.float32))
+        return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
+
+    def state(self) -> dict:
+        """Plain data to resume from (the block keys in id order and their bits; 64 bytes per block)."""
+        return {"voxel": self.voxel, "keys_by_id": self._keys_by_id[: self._n_blocks].copy(),
+                "bits": self._bits[: self._n_blocks * _BLOCK_BYTES].copy()}
+
+    @classmethod
+    def from_state(cls, state: dict) -> "VoxelSet":
+        """The set ``state()`` saved."""
+        out = cls(float(state["voxel"]))
+        keys = np.asarray(state["keys_by_id"], np.int64)
+        out._n_blocks = len(keys)
+        out._keys_by_id = _grown(out._keys_by_id, len(keys))
+        out._keys_by_id[: len(keys)] = keys
+        out._bits = _grown(out._bits, len(keys) * _BLOCK_BYTES)
+        out._bits[: len(keys) * _BLOCK_BYTES] = state["bits"]
+        order = np.argsort(keys)
+        out._block_keys, out._block_ids = keys[order], order.astype(np.int64)
+        out._count = int(np.bitwise_count(out._bits).sum(dtype=np.int64))
+        return out
+
+    def __len__(self) -> int:
+        return self._count
+
+    @property
+    def nbytes(self) -> int:
+        return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes)
 
 
 class LocalMap:

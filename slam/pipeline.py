@@ -23,7 +23,7 @@ import numpy as np
 from slam.backend import OdometryBackend, make_backend
 from slam.deskew import deskew_scan
 from slam.frame import Extrinsics, Frame
-from slam.localmap import LocalMap, VoxelMap, voxel_downsample
+from slam.localmap import LocalMap, VoxelMap, VoxelSet
 from slam.motion import MotionPrior
 from slam.registration import preprocess, register_scan
 from slam.types import ImuSample, OdomSample, Scan, TreeRecord
@@ -80,7 +80,8 @@ class PipelineState:
     recent_odom: list
     motion: dict
     local_map: dict
-    map_points: np.ndarray
+    map_points: np.ndarray | dict
+    """icp mode: the output map's points; graph mode: the coverage map's ``VoxelSet.state()``."""
     clouds: list
     backend: object
     trees: list
@@ -228,9 +229,9 @@ class Pipeline:
             clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = cloud_base[ranges <= slam.map_max_range]
-                if self._keep_clouds:
-                    detection_cloud = voxel_downsample(near, slam.map_voxel)
-                    fresh = self.map.insert(transform_points(T, detection_cloud.astype(np.float64)))
+                if self._keep_clouds:  # one pass: the scan's 2 cm voxels (in the map frame) and which of them are new
+                    first, fresh = self.map.insert(transform_points(T, near.astype(np.float64)))
+                    detection_cloud = near[first]
                     if fresh.any():
                         self._clouds.append((stamp, detection_cloud[fresh]))
                 else:
@@ -252,10 +253,10 @@ class Pipeline:
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
 
-    def _empty_map(self) -> VoxelMap:
-        """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map that decides
-        which points of a scan are new (placed with the front end's poses)."""
-        return VoxelMap(self.config.slam.map_voxel, exact_fresh=self._keep_clouds)
+    def _empty_map(self) -> VoxelMap | VoxelSet:
+        """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map (a ``VoxelSet``,
+        no points) that decides which points of a scan are new (placed with the front end's poses)."""
+        return VoxelSet(self.config.slam.map_voxel) if self._keep_clouds else VoxelMap(self.config.slam.map_voxel)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
@@ -278,7 +279,8 @@ class Pipeline:
             T_prev=None if self._T_prev is None else self._T_prev.copy(), t_prev=self._t_prev,
             recent_odom=list(self._recent_odom), motion=self.motion.state(),
             local_map=self.local_map.state(),
-            map_points=self.map.points().copy(), clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
+            map_points=self.map.state() if isinstance(self.map, VoxelSet) else self.map.points().copy(),
+            clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
             consecutive_fallbacks=self._consecutive_fallbacks,
         )
 
@@ -303,8 +305,11 @@ class Pipeline:
         self._recent_odom = list(state.recent_odom)
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
-        self.map = self._empty_map()
-        self.map.insert(state.map_points)
+        if isinstance(state.map_points, dict):  # graph mode: the coverage map's own state
+            self.map = VoxelSet.from_state(state.map_points)
+        else:
+            self.map = self._empty_map()
+            self.map.insert(state.map_points)
         self._clouds = list(state.clouds)
         self._trees = list(state.trees)
         self._consecutive_fallbacks = int(state.consecutive_fallbacks)

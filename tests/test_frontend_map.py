@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 
-from slam.localmap import VoxelMap, voxel_downsample, voxel_keys
+from slam.localmap import VoxelMap, VoxelSet, voxel_downsample, voxel_keys
 
 
 def _from_earliest_scan(kept: np.ndarray, scans: list[np.ndarray], voxel: float) -> bool:
@@ -57,18 +59,37 @@ def test_voxel_downsample_keeps_the_first_point_of_each_voxel_in_input_order():
     np.testing.assert_array_equal(voxel_downsample(many, 0.2), many[np.sort(first)])
 
 
-def test_insert_reports_exactly_one_fresh_point_per_new_voxel():
+def test_voxel_set_reports_exactly_one_fresh_point_per_new_voxel():
     rng = np.random.default_rng(11)
-    first = rng.uniform(0.0, 2.0, size=(5000, 3)).astype(np.float32)
-    second = rng.uniform(1.0, 3.0, size=(5000, 3)).astype(np.float32)  # overlaps half of the first in x, y and z
-    vm = VoxelMap(0.05, merge_every_points=100, exact_fresh=True)  # small queues: the second insert checks against merged tiles
-    assert vm.insert(first).sum() == len(np.unique(voxel_keys(first, 0.05)))
-    vm._merge_all()
-    fresh = vm.insert(second)
-    held = np.isin(voxel_keys(second, 0.05), voxel_keys(first, 0.05))
-    assert not (fresh & held).any()  # nothing already held is reported fresh
-    assert fresh.sum() == len(np.unique(voxel_keys(second[~held], 0.05)))  # one per new voxel
-    assert len(vm) == len(np.unique(voxel_keys(np.r_[first, second], 0.05)))
+    first = rng.uniform(0.0, 2.0, size=(5000, 3))
+    second = rng.uniform(1.0, 3.0, size=(5000, 3))  # overlaps half of the first in x, y and z
+    vs = VoxelSet(0.05)
+    kept, fresh = vs.insert(first)
+    np.testing.assert_array_equal(first[kept].astype(np.float32), voxel_downsample(first, 0.05))  # the first point per voxel
+    assert fresh.all() and len(vs) == len(np.unique(voxel_keys(first, 0.05)))
+    kept, fresh = vs.insert(second)
+    np.testing.assert_array_equal(second[kept].astype(np.float32), voxel_downsample(second, 0.05))
+    held = np.isin(voxel_keys(second[kept], 0.05), voxel_keys(first, 0.05))
+    np.testing.assert_array_equal(fresh, ~held)  # new voxels only, each once
+    all_keys = np.unique(voxel_keys(np.r_[first, second], 0.05))
+    assert len(vs) == len(all_keys)
+    np.testing.assert_array_equal(np.sort(voxel_keys(vs.points(), 0.05)), all_keys)  # voxel centres, one per voxel
+    again = VoxelSet.from_state(pickle.loads(pickle.dumps(vs.state())))  # a checkpoint holds the same voxels
+    assert len(again) == len(vs) and not again.insert(np.r_[first, second])[1].any()
+    shifted = second + 7.0  # far from both: every voxel new, in both copies alike
+    np.testing.assert_array_equal(again.insert(shifted)[1], vs.insert(shifted)[1])
+    assert len(again) == len(vs) == len(all_keys) + len(np.unique(voxel_keys(shifted, 0.05)))
+
+
+def test_voxel_set_blocks_meet_at_negative_coordinates():
+    """Voxels on both sides of 0 and of block edges (16 cm) fall in different blocks and are all kept apart."""
+    grid = np.stack(np.meshgrid(*[np.arange(-0.2, 0.2, 0.02) + 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)
+    vs = VoxelSet(0.02)
+    kept, fresh = vs.insert(grid)
+    assert len(kept) == fresh.sum() == len(grid) == len(vs)
+    centres = vs.points()
+    rows = lambda a: a[np.lexsort(np.floor(a / 0.02).T)]  # noqa: E731  (the grid points are voxel centres)
+    np.testing.assert_allclose(rows(centres), rows(grid), atol=1e-6)
 
 
 def test_graph_mode_map_clouds_follow_the_area_not_the_time_standing_still():
