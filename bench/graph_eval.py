@@ -107,17 +107,19 @@ def merge(base: dict, overrides: dict) -> dict:
 
 
 class CachedDetector:
-    """The trunk detector memoised by frame stamp (its input, the front end's local cloud, does not change between
-    replays of one recording), kept in a pickle."""
+    """The trunk detector memoised by frame stamp and a fingerprint of its input cloud (the front end's local cloud
+    does not change between replays of one recording, unless the frame it is given in does), kept in a pickle."""
 
     def __init__(self, detector, path: str):
         self.detector, self.path = detector, path
         self.memo = pickle.load(open(path, "rb")) if path and os.path.exists(path) else {}
 
     def __call__(self, cloud, stamp):
-        if stamp not in self.memo:
-            self.memo[stamp] = self.detector(cloud, stamp)
-        return self.memo[stamp]
+        # the stamp and a fingerprint of the cloud: the same submap in another frame is another detection
+        key = (float(stamp), len(cloud), round(float(np.sum(np.asarray(cloud, float)[:, :3] @ np.array([1.0, 2.0, 3.0]))), 3))
+        if key not in self.memo:
+            self.memo[key] = self.detector(cloud, stamp)
+        return self.memo[key]
 
     def save(self) -> None:
         if self.path:

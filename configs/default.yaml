@@ -75,8 +75,11 @@ dbh:
   max_dbh_m: 2.0
   min_cylinder_share: 0.5
   model_error_ratio: 0.3
-  out_of_roundness: 0.0375
+  out_of_roundness: 0.0175
   surface_noise_m: 0.015
+  noise_correction: true
+  range_noise_m: null
+  noise_min_gap_deg: 60.0
   max_tilt_deg: 35.0
   max_cylinder_spread: 0.25
   continuity_filter: true
@@ -124,6 +127,10 @@ slam:
     use_landmarks: true
     use_loop_closure: true
     icp_information_scale: 0.1
+    icp_factor: drift
+    icp_drift_sigma_m_per_sqrt_m: 0.005
+    icp_drift_sigma_rad_per_sqrt_m: 0.003
+    icp_drift_floor_m: 0.001
     estimate_icp_scale: true
     icp_scale_sigma: 0.01
     estimate_trunk_range_bias: true
@@ -170,6 +177,7 @@ slam:
       prune_after_keyframes: 10
       merge_distance_m: 0.15
       submap_frames: 5
+      detect_in_level_frame: true
     loop:
       search_radius_m: 20.0
       min_keyframe_gap: 30

@@ -11,6 +11,10 @@ slam:
     use_landmarks: true
     use_loop_closure: true
     icp_information_scale: 0.1
+    icp_factor: drift
+    icp_drift_sigma_m_per_sqrt_m: 0.005
+    icp_drift_sigma_rad_per_sqrt_m: 0.003
+    icp_drift_floor_m: 0.001
     estimate_icp_scale: true
     icp_scale_sigma: 0.01
     estimate_trunk_range_bias: true
@@ -57,6 +61,7 @@ slam:
       prune_after_keyframes: 10
       merge_distance_m: 0.15
       submap_frames: 5
+      detect_in_level_frame: true
     loop:
       search_radius_m: 20.0
       min_keyframe_gap: 30

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import slam.graph.backend as backend_module
-from slam.frame import Extrinsics
+from slam.frame import Extrinsics, Frame
 from slam.graph import GraphBackend, GraphConfig
 from slam.graph.loop import LoopAttempt, LoopMatch
 from slam.graph.synthetic import loop_scenario, position_errors, run_scenario
@@ -202,3 +202,41 @@ def test_icp_scale_and_trunk_range_bias_are_estimated_so_the_path_keeps_its_leng
                 assert stats["icp_scale"] > 1.0003, stats
     assert min(errors[False]) > 0.0015  # without the estimates the path stays ~0.2 % short
     assert np.mean(errors[True]) < 0.6 * np.mean(errors[False]), errors
+
+
+def test_trunks_are_detected_in_the_gravity_level_frame_on_a_slope():
+    """A base pitched 17 deg (30 % slope) by the IMU's gravity: the detector gets the submap with the stem along z,
+    and the sighting lands where the stem stands."""
+    from slam.graph.landmarks import TrunkDetection
+    from slam.types import ImuSample
+
+    pitch = np.arctan(0.3)
+    T_world_base = se3_from_xyz_rpy([0.0, 0.0, 0.0], [0.0, -pitch, 0.0])  # nose up on the slope
+    stem_xy = np.array([4.0, 1.0])
+    z = np.linspace(0.5, 2.5, 200)
+    angle = np.linspace(0, 2 * np.pi, 200)
+    stem_world = np.c_[stem_xy[0] + 0.1 * np.cos(angle * 7), stem_xy[1] + 0.1 * np.sin(angle * 7), z]
+    cloud_base = (np.linalg.inv(T_world_base) @ np.c_[stem_world, np.ones(len(z))].T).T[:, :3]
+    seen = []
+
+    def detector(cloud, stamp):
+        centred = cloud - cloud.mean(axis=0)
+        axis = np.linalg.svd(centred, full_matrices=False)[2][0]
+        seen.append(abs(axis[2]))
+        at_breast = cloud[np.abs(cloud[:, 2] - np.median(cloud[:, 2])) < 0.3]
+        centre = np.r_[at_breast[:, :2].mean(axis=0), np.median(cloud[:, 2])]
+        return [TrunkDetection(point_base=centre, radius=0.1, covariance_xy=np.eye(2) * 1e-4, height_above_ground=1.3)]
+
+    backend = GraphBackend(GraphConfig(use_wheel=False), trunk_detector=detector)
+    gravity_base = T_world_base[:3, :3].T @ np.array([0.0, 0.0, 9.80665])  # the specific force at rest
+    for k in range(60):
+        backend.add_imu(ImuSample(-0.6 + 0.01 * k, np.zeros(3), gravity_base))
+    frame = Frame(stamp=0.0, T_world_base=np.eye(4), information=np.eye(6) * 1e4, cloud_base=np.zeros((0, 3)),
+                  T_prev_curr=np.eye(4), detection_cloud_base=cloud_base.astype(np.float32))
+    backend.add_frame(frame)
+    assert seen and seen[0] > np.cos(np.radians(1.0))  # the stem along the detector's z within 1 deg
+    (landmark,) = backend.landmarks.landmarks.values()
+    _, kf = backend.keyframes()
+    np.testing.assert_allclose(kf[0][:3, :3], T_world_base[:3, :3], atol=1e-3)  # the first pose levelled by gravity
+    world = kf[0] @ np.r_[landmark.observations[0].point_base, 1.0]
+    np.testing.assert_allclose(world[:2], stem_xy, atol=0.02)

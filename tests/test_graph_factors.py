@@ -115,7 +115,9 @@ def test_scaled_icp_and_range_bias_trunk_factors_match_central_differences(rng, 
     values.insert(L(0), rng.normal(0, 5, 2))
     values.insert(D(0), np.array([rng.normal(0, 0.02)]))
     unit6, unit2 = gtsam.noiseModel.Unit.Create(6), gtsam.noiseModel.Unit.Create(2)
+    origin = rng.normal(0, 10, 3)
     for factor in (scaled_between_factor(X(0), X(1), S(0), rel.matrix(), unit6),
+                   scaled_between_factor(X(0), X(1), S(0), rel.matrix(), unit6, origin=origin),
                    trunk_factor(X(0), L(0), rng.normal(0, 4, 3), unit2, range_bias_key=D(0))):
         np.testing.assert_allclose(factor.linearize(values).jacobian()[0], _numerical_factor_jacobian(factor, values), atol=1e-6)
     # at scale 1 the scaled factor is gtsam's BetweenFactorPose3
@@ -123,3 +125,43 @@ def test_scaled_icp_and_range_bias_trunk_factors_match_central_differences(rng, 
     plain = gtsam.BetweenFactorPose3(X(0), X(1), rel, unit6)
     np.testing.assert_allclose(scaled_between_factor(X(0), X(1), S(0), rel.matrix(), unit6).unwhitenedError(values),
                                plain.unwhitenedError(values), atol=1e-10)
+
+
+def test_scaling_about_an_origin_continues_the_unscaled_measurement_there(rng):
+    """A front-end pose at the scale's origin is measured the same at any scale; elsewhere the offset scales."""
+    from gtsam.symbol_shorthand import S
+
+    from slam.graph.factors import scaled_between_factor
+
+    Z, T = _random_pose(rng), _random_pose(rng)
+    unit6 = gtsam.noiseModel.Unit.Create(6)
+    values = gtsam.Values()
+    values.insert(X(0), Z)
+    values.insert(X(1), Z.compose(T))
+    values.insert(S(0), np.array([1.01]))
+    at_origin = scaled_between_factor(X(0), X(1), S(0), T.matrix(), unit6, origin=T.translation())
+    np.testing.assert_allclose(at_origin.unwhitenedError(values), np.zeros(6), atol=1e-12)
+    shifted = T.matrix().copy()
+    shifted[:3, 3] += np.array([0.0, 0.0, 10.0])  # a pose 10 m above the origin, measured at scale 1.01
+    values.update(X(1), Z.compose(gtsam.Pose3(gtsam.Rot3(T.rotation().matrix()), T.translation() + [0, 0, 10.1])))
+    factor = scaled_between_factor(X(0), X(1), S(0), shifted, unit6, origin=T.translation())
+    np.testing.assert_allclose(factor.unwhitenedError(values), np.zeros(6), atol=1e-9)
+
+
+def test_the_front_ends_drift_noise_holds_at_the_vehicle_not_at_the_map_origin(rng):
+    """Z(k-1)^-1 Z(k) perturbed by a rotation at the vehicle, 20 m from the origin, whitens to its own size."""
+    from slam.graph.config import GraphConfig
+    from slam.graph.noise import NoiseModels
+
+    config = GraphConfig()
+    T_front = gtsam.Pose3(gtsam.Rot3.Yaw(0.7), np.array([20.0, -5.0, 1.0])).matrix()
+    noise = NoiseModels(config).icp_drift(1.0, T_front)
+    sigma_rad = config.icp_drift_sigma_rad_per_sqrt_m
+    xi_vehicle = np.r_[0.0, 0.0, sigma_rad, 0.0, 0.0, 0.0]  # one sigma of yaw at the vehicle
+    # the same motion seen from the map origin: Z' = Z T Exp(xi) T^-1
+    delta = gtsam.Pose3(T_front).compose(gtsam.Pose3.Expmap(xi_vehicle)).compose(gtsam.Pose3(T_front).inverse())
+    whitened = noise.whiten(gtsam.Pose3.Logmap(delta))
+    assert np.linalg.norm(whitened) == pytest.approx(1.0, rel=1e-6)
+    # a diagonal model at the origin would have taken the 6 cm swing of the vehicle for a 12-sigma drift
+    origin_diag = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sigma_rad), np.full(3, config.icp_drift_sigma_m_per_sqrt_m)])
+    assert np.linalg.norm(origin_diag.whiten(gtsam.Pose3.Logmap(delta))) > 10.0

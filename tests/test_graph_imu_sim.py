@@ -56,3 +56,22 @@ def test_the_true_bias_removes_the_simulated_bias_drift(simulation):
     corrected = _errors(simulation, imu, T_base_imu, 10.0, 14.0, true_bias)
     assert biased[0] > 0.2  # 0.1 m/s^2 over 4 s: ~0.8 m if uncorrected
     assert corrected[0] < 0.05 and corrected[1] < np.radians(0.2)
+
+
+def test_the_lever_arm_is_moved_to_the_base_on_rolling_terrain():
+    """Young site (30 % slope, rolling): noise-free IMU 0.2 m above the base, 1 s keyframe intervals.
+
+    GTSAM's ``body_P_sensor`` leaves out the lever arm's angular-acceleration term (3-7 mm/s of base velocity
+    error per second here); ``ImuBuffer`` moves the readings to the base itself.
+    """
+    simulation = Simulation(make_config(site="young", trajectory="loop", duration_s=40.0, seed=1))
+    model = simulation.config.sim.imu.model_copy(update=dict(
+        gyro_noise_density=0.0, accel_noise_density=0.0, gyro_bias_random_walk=0.0, accel_bias_random_walk=0.0,
+        gyro_bias_sigma=0.0, accel_bias_sigma=0.0))
+    T_base_imu = simulation.config.sensors.imu.matrix()
+    assert np.linalg.norm(T_base_imu[:3, 3]) > 0.1
+    imu = simulate_imu(simulation.trajectory, model, T_base_imu, np.random.default_rng(0))
+    errors = np.array([_errors(simulation, imu, T_base_imu, t0, t0 + 1.0, gtsam.imuBias.ConstantBias())
+                       for t0 in np.arange(5.0, 35.0, 1.0)])
+    position, angle, velocity = np.sqrt(np.mean(errors ** 2, axis=0))
+    assert velocity < 0.002 and position < 0.0015 and angle < 1e-5

@@ -2,8 +2,9 @@
 
 States at keyframes: X (Pose3, base in the map frame), V (world velocity),
 B (IMU bias); trunk landmarks L (Point2, see ``slam.graph.factors``).
-Between consecutive keyframes: the front end's ICP step (its information, its
-translation times the shared scale S(0)), wheel odometry (skid-steer noise) and
+The front end's pose at each keyframe is measured in its own slowly drifting map
+frame Z(k) (its information; translations times the shared scale S(0)); between
+consecutive keyframes: the random walk of Z, wheel odometry (skid-steer noise) and
 IMU preintegration (CombinedImuFactor). Trunk sightings share a range bias D(0).
 ISAM2 gets only the new factors and values at each keyframe. Non-keyframe
 poses are their keyframe's optimised pose times the front end's relative
@@ -20,7 +21,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, D, L, S, V, X
+from gtsam.symbol_shorthand import B, D, L, S, V, X, Z
 from scipy.spatial.transform import Rotation
 
 from slam.frame import Frame, FrameResult
@@ -35,6 +36,17 @@ from slam.types import ImuSample, OdomSample, TreeRecord
 from treeslam.geometry import interpolate_poses, invert_se3, se3_from_quat, transform_points
 
 log = logging.getLogger(__name__)
+
+
+def level_frame(T_world_base: np.ndarray) -> np.ndarray:
+    """The pose (4x4) at the base origin with the base's heading and the world's z (roll and pitch removed)."""
+    heading = float(np.arctan2(T_world_base[1, 0], T_world_base[0, 0]))
+    if abs(T_world_base[2, 0]) > 0.95:  # base x close to vertical: take the heading from the y axis
+        heading = float(np.arctan2(-T_world_base[0, 1], T_world_base[1, 1]))
+    out = np.eye(4)
+    out[:2, :2] = [[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]]
+    out[:3, 3] = T_world_base[:3, 3]
+    return out
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -127,7 +139,9 @@ class GraphBackend:
         self._last_loop_kf = -10**9
         self._roll_pitch_anchored = False
         self._icp_scale_in_graph = False
+        self._icp_scale_origin = np.zeros(3)  # front-end position where S(0) entered (drift model's scale origin)
         self._x0_initial = np.eye(4)
+        self._front_to_level = np.eye(4)  # front end's map frame -> gravity-level (first keyframe's accelerometer)
         self._seed, self._extrinsics = seed, extrinsics
         self.inputs = InputLog()  # what state() saves and restore() replays
 
@@ -170,6 +184,11 @@ class GraphBackend:
     def _frame_pose(self, i: int) -> np.ndarray:
         return self._kf_opt[self._frame_kf[i]] @ self._scaled(self._frame_rel[i])
 
+    @property
+    def _icp_drift(self) -> bool:
+        """The front end's poses enter as absolute measurements in its drifting map frame ``Z(k)``."""
+        return self.config.use_icp and self.config.icp_factor == "drift"
+
     def icp_scale(self) -> float:
         """The estimated scale of the front end's translations (1 when not estimated)."""
         return float(self.estimate.atVector(S(0))[0]) if self.estimate.exists(S(0)) else 1.0
@@ -201,9 +220,16 @@ class GraphBackend:
         if k == 0:
             guess = self._gravity_aligned(T_front, stamp) if cfg.use_imu else T_front
             self._x0_initial = guess
+            if cfg.use_landmarks and cfg.landmark.detect_in_level_frame:
+                level = guess if cfg.use_imu else self._gravity_aligned(T_front, stamp)
+                self._front_to_level = level @ invert_se3(T_front)
             sigmas = np.r_[0.1, 0.1, 1e-3, 1e-3, 1e-3, 1e-3] if cfg.use_imu else np.full(6, 1e-3)
             graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(guess), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
             values.insert(X(0), pose3_from_matrix(guess))
+            if self._icp_drift:
+                # the front end's map frame at the first keyframe: defined by the first pose
+                values.insert(Z(0), pose3_from_matrix(guess @ invert_se3(T_front)))
+                graph.add(between_pose_factor(Z(0), X(0), T_front, self.noise.prior_pose()))
             if cfg.use_imu:
                 v0 = np.zeros(3)
                 if self.odom.last is not None:
@@ -255,10 +281,24 @@ class GraphBackend:
         rel_front = invert_se3(self._kf_front[prev]) @ T_front
         constrained = 0
         guess = T_prev @ self._scaled(rel_front)
+        icp_ok = cfg.use_icp and frame.information is not None and frame.status == "ok"
+        if self._icp_drift:
+            # the front end's map frame drifts slowly; a failed registration may have moved it: a loose link
+            step = float(np.linalg.norm(rel_front[:3, 3]))
+            drift = self.noise.icp_drift(step, T_front) if icp_ok else self.noise.fallback_between()
+            graph.add(gtsam.BetweenFactorPose3(Z(prev), Z(k), gtsam.Pose3(), drift))
+            values.insert(Z(k), self.estimate.atPose3(Z(prev)))
         if not cfg.use_icp:
             self._skip("icp", "disabled")
-        elif frame.information is None or frame.status != "ok":
+        elif not icp_ok:
             self._skip("icp", frame.reason or "registration_failed")
+        elif self._icp_drift:
+            noise = self.noise.icp_between(frame.information)
+            if self._icp_scale_in_graph:
+                graph.add(scaled_between_factor(Z(k), X(k), S(0), T_front, noise, origin=self._icp_scale_origin))
+            else:
+                graph.add(between_pose_factor(Z(k), X(k), T_front, noise))
+            constrained += 1
         else:
             if self._icp_scale_in_graph:
                 graph.add(scaled_between_factor(X(prev), X(k), S(0), rel_front, self.noise.icp_between(frame.information)))
@@ -386,16 +426,24 @@ class GraphBackend:
         """Detect, associate, create/confirm landmarks and add their factors; then try a loop closure."""
         cfg = self.config
         lmap = self.landmarks
-        detections = self.inputs.detect(self._detect, self._kf_front[k], stamp, self.skipped)  # recorded for restore()
+        # the detector expects stems standing along z: give it the submap in the keyframe's gravity-level frame
+        # (the front end's pose levelled by the first keyframe's gravity: the same frame in every run of a recording)
+        T_front = self._kf_front[k]
+        T_det_front = T_front
+        if cfg.landmark.detect_in_level_frame:
+            T_det_front = invert_se3(self._front_to_level) @ level_frame(self._front_to_level @ T_front)
+        detections = self.inputs.detect(self._detect, T_det_front, stamp, self.skipped)  # recorded for restore()
         changed: set[int] = set()
         if len(detections) < 3:
             self._skip("landmarks", "fewer_than_3_trunks")
         if detections:
-            points = np.array([np.asarray(d.point_base, float) for d in detections])
+            T_base_det = invert_se3(T_front) @ T_det_front
+            points_det = np.array([np.asarray(d.point_base, float) for d in detections])
+            points = transform_points(T_base_det, points_det)  # the axis points in the base frame
             radii = np.array([float(d.radius) for d in detections])
-            R2 = guess[:2, :2]
-            cov_base = np.stack([self.noise.landmark_covariance(d.covariance_xy, d.point_base) for d in detections])
-            cov_world = np.einsum("ij,djk,lk->dil", R2, cov_base, R2)
+            R2 = (guess @ T_base_det)[:2, :2]
+            cov_det = np.stack([self.noise.landmark_covariance(d.covariance_xy, p) for d, p in zip(detections, points_det)])
+            cov_world = np.einsum("ij,djk,lk->dil", R2, cov_det, R2)
             world = transform_points(guess, points)
             heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
             ids = lmap.associate(world[:, :2], cov_world, radii, guess[:2, 3], cfg.landmark.sigma_xy_m)
@@ -438,6 +486,7 @@ class GraphBackend:
             graph.add(gtsam.PriorFactorVector(S(0), np.ones(1), self.noise.prior_icp_scale()))
             values.insert(S(0), np.ones(1))
             self._icp_scale_in_graph = True
+            self._icp_scale_origin = self._kf_front[-1][:3, 3].copy()
         lm.xy = self._observed_xy(lm)
         lm.confirmed = lm.in_graph = True
         values.insert(L(lm.landmark_id), lm.xy.copy())
@@ -502,7 +551,8 @@ class GraphBackend:
     # --- results --------------------------------------------------------------------------------
     def _refresh(self) -> None:
         """Copy the ISAM2 estimate into numpy: keyframe poses and landmark positions."""
-        rows = gtsam.utilities.extractPose3(self.estimate)
+        # every Pose3 of the estimate, by key: X(0..n-1) come before the front end's frames Z(.) ('x' < 'z')
+        rows = gtsam.utilities.extractPose3(self.estimate)[: len(self._kf_stamps)]
         poses = np.zeros((len(rows), 4, 4))
         poses[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
         poses[:, :3, 3] = rows[:, 9:12]

@@ -99,6 +99,10 @@ class LandmarkConfig(StrictModel):
     """Confirmed landmarks whose axes are closer than this are merged, metres."""
     submap_frames: int = Field(5, ge=1)
     """Frames accumulated into the local cloud that trunks are detected in."""
+    detect_in_level_frame: bool = True
+    """Detect trunks in the keyframe's gravity-level frame (the estimated roll and pitch removed), not its base
+    frame: the detector takes z for the stems' direction, and on the young site's 30 % slope the base frame tilts
+    them by 17 deg (half of the sightings then landed > 25 cm from any true stem)."""
 
 
 class LoopConfig(StrictModel):
@@ -150,6 +154,22 @@ class GraphConfig(StrictModel):
     """Close loops by matching trunk constellations."""
     icp_information_scale: float = Field(0.1, gt=0, le=1)
     """Scale on the front end's ICP information (ICP information is known to be overconfident)."""
+    icp_factor: Literal["drift", "between"] = "drift"
+    """How the front end's poses enter the graph. ``drift``: each keyframe's scan-to-map pose is an absolute
+    measurement in the front end's map frame ``Z(k)``, with white noise from the registration's information, and
+    that frame drifts as a slow random walk (``icp_drift_*``). ``between``: consecutive poses give a between factor,
+    which treats the step errors as independent; scan-to-map step errors are differences of absolute errors (lag-1
+    autocorrelation -0.5 to -0.9 on the simulated young loop), so ``between`` claims a long-range uncertainty tens
+    of times too large and lets IMU and wheel factors pull the map off."""
+    icp_drift_sigma_m_per_sqrt_m: float = Field(0.005, gt=0)
+    """Random walk of the front end's map frame in translation, m per sqrt(m travelled) (0.005: 5 cm per 100 m)."""
+    icp_drift_sigma_rad_per_sqrt_m: float = Field(0.003, gt=0)
+    """Random walk of the front end's map frame in rotation, rad per sqrt(m travelled) (0.003: 1.7 deg per 100 m).
+    Tighter follows a good front end better without landmarks (young loop, ICP + IMU + wheels: APE 0.99 cm at
+    0.001, 1.93 cm at 0.003; with landmarks 0.77 and 0.80) but cannot follow a front end that drifts 0.3 deg/m
+    (the synthetic test loops) to its loop closure."""
+    icp_drift_floor_m: float = Field(0.001, gt=0)
+    """Smallest translation sigma of one keyframe step of that random walk, metres (radians: a fifth of it)."""
     estimate_icp_scale: bool = True
     """The ICP factors share one translation scale ``S(0)`` that the graph estimates: scan-to-map ICP
     under-estimates translation by ~0.1-0.2 % (the simulated mature loop), a bias that white between factors

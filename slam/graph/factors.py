@@ -95,17 +95,20 @@ def between_pose_factor(key_a: int, key_b: int, T_a_b: np.ndarray, noise: gtsam.
     return gtsam.BetweenFactorPose3(key_a, key_b, pose3_from_matrix(T_a_b), noise)
 
 
-def scaled_between_error(pose_a: gtsam.Pose3, pose_b: gtsam.Pose3, scale: float, T_a_b: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Error (6,) of a relative pose ``T_a_b`` (4x4) whose translation is scaled by ``scale``, and its Jacobians
-    wrt pose a (6x6), pose b (6x6) and the scale (6x1).
+def scaled_between_error(pose_a: gtsam.Pose3, pose_b: gtsam.Pose3, scale: float, T_a_b: np.ndarray,
+                         origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Error (6,) of a relative pose ``T_a_b`` (4x4) whose translation is scaled by ``scale`` about ``origin``
+    (3-vector, m; zero by default), and its Jacobians wrt pose a (6x6), pose b (6x6) and the scale (6x1).
 
-    ``e = Log(M(s)^-1 X_a^-1 X_b)`` with ``M(s) = (R, s t)``: a between factor that learns a scale error of the
-    measurement (scan-to-map ICP under-estimates translation, see docs/slam-graph.md).
+    ``e = Log(M(s)^-1 X_a^-1 X_b)`` with ``M(s) = (R, o + s (t - o))``: a between factor that learns a scale error
+    of the measurement (scan-to-map ICP under-estimates translation, see docs/slam-graph.md). A non-zero origin
+    serves the front end's absolute poses (``X_a`` its drifting map frame), scaled about the position where the
+    scale entered the graph so that the scaled measurements continue the unscaled ones.
     """
     R = np.asarray(T_a_b, float)[:3, :3]
-    t = np.asarray(T_a_b, float)[:3, 3]
-    measured = gtsam.Pose3(gtsam.Rot3(R), scale * t)
+    o = np.zeros(3) if origin is None else np.asarray(origin, float).reshape(3)
+    t = np.asarray(T_a_b, float)[:3, 3] - o
+    measured = gtsam.Pose3(gtsam.Rot3(R), o + scale * t)
     H_a, H_b = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
     relative = pose_a.between(pose_b, H_a, H_b)
     H_m, H_rel = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
@@ -116,20 +119,23 @@ def scaled_between_error(pose_a: gtsam.Pose3, pose_b: gtsam.Pose3, scale: float,
     return error, H_log @ H_rel @ H_a, H_log @ H_rel @ H_b, (H_log @ H_m @ d_measured_d_scale).reshape(6, 1)
 
 
-def _scaled_between_error_function(T_a_b: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+def _scaled_between_error_function(T_a_b: np.ndarray, origin: np.ndarray | None, this: gtsam.CustomFactor,
+                                   values: gtsam.Values, jacobians) -> np.ndarray:
     keys = this.keys()
     error, J_a, J_b, J_s = scaled_between_error(values.atPose3(keys[0]), values.atPose3(keys[1]),
-                                                float(values.atVector(keys[2])[0]), T_a_b)
+                                                float(values.atVector(keys[2])[0]), T_a_b, origin)
     if jacobians is not None:
         jacobians[0], jacobians[1], jacobians[2] = J_a, J_b, J_s
     return error
 
 
 def scaled_between_factor(key_a: int, key_b: int, scale_key: int, T_a_b: np.ndarray,
-                          noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    """A relative-pose factor measuring ``T_a_b`` (4x4) with its translation times the scalar (1-vector) ``scale_key``."""
+                          noise: gtsam.noiseModel.Base, origin: np.ndarray | None = None) -> gtsam.CustomFactor:
+    """A relative-pose factor measuring ``T_a_b`` (4x4) with its translation times the scalar (1-vector) ``scale_key``
+    (about ``origin``, 3-vector m, when given)."""
+    o = None if origin is None else np.asarray(origin, float).reshape(3).copy()
     return gtsam.CustomFactor(noise, [key_a, key_b, scale_key],
-                              partial(_scaled_between_error_function, np.asarray(T_a_b, float).copy()))
+                              partial(_scaled_between_error_function, np.asarray(T_a_b, float).copy(), o))
 
 
 def landmark_merge_factor(key_keep: int, key_merged: int, noise: gtsam.noiseModel.Base) -> gtsam.BetweenFactorPoint2:

@@ -61,7 +61,8 @@ class NoiseModels:
         return gtsam.noiseModel.Diagonal.Sigmas(sigmas)
 
     def icp_between(self, information: np.ndarray) -> gtsam.noiseModel.Base:
-        """The front end's registration information (6x6, GTSAM order), scaled, plus a sigma floor.
+        """The front end's registration information (6x6, GTSAM order), scaled, plus a sigma floor: the noise of a
+        keyframe's scan-to-map pose (``icp_factor: drift``) or of a keyframe step (``between``).
 
         ICP Hessians are overconfident: the information is scaled by
         ``icp_information_scale`` and the floor covariance
@@ -74,6 +75,21 @@ class NoiseModels:
         covariance = (vecs / np.clip(vals, 1e-6, None)) @ vecs.T
         floor = np.r_[np.full(3, self.config.icp_min_sigma_rad), np.full(3, self.config.icp_min_sigma_m)] ** 2
         return gtsam.noiseModel.Gaussian.Covariance(covariance + np.diag(floor))
+
+    def icp_drift(self, distance_m: float, T_front: np.ndarray) -> gtsam.noiseModel.Base:
+        """Random walk of the front end's map frame ``Z`` over one keyframe step of ``distance_m`` metres.
+
+        The sigmas hold at the vehicle (the front end's pose ``T_front``, 4x4): the error of ``Z(k-1)^-1 Z(k)``
+        lives at the map origin, so its covariance is the vehicle's moved by the adjoint of ``T_front``
+        (a diagonal at the origin would turn a small rotation into a drift growing with the distance from it).
+        """
+        c = self.config
+        root = float(np.sqrt(max(distance_m, 0.0)))
+        rot = max(c.icp_drift_sigma_rad_per_sqrt_m * root, 0.2 * c.icp_drift_floor_m)
+        trans = max(c.icp_drift_sigma_m_per_sqrt_m * root, c.icp_drift_floor_m)
+        adjoint = pose3_from_matrix(T_front).AdjointMap()
+        covariance = adjoint @ np.diag(np.r_[np.full(3, rot), np.full(3, trans)] ** 2) @ adjoint.T
+        return gtsam.noiseModel.Gaussian.Covariance(0.5 * (covariance + covariance.T))
 
     def prior_icp_scale(self) -> gtsam.noiseModel.Base:
         """Prior on the ICP translation scale (a 1-vector around 1)."""
