@@ -4,6 +4,7 @@ deskewing on/off, and KISS-ICP (the peer) on the same scans.
     .venv/bin/python bench/frontend_eval.py [--sites young mixed mature maple] [--trajectories loop exhaustive]
         [--speeds 0.5 1.0] [--duration 60] [--deskew-off-sites mature] [--no-dbh] [--no-peer]
         [--jsonl FILE] [--save-dir DIR --save-sites young]
+    .venv/bin/python bench/frontend_eval.py --report FILE.jsonl | --diagnose RUN.npz | --rescore RUN.npz ...
 
 Every scan of a run is simulated once and fed in lockstep to our front end (icp mode, anchored at the first
 truth pose), KISS-ICP and the truth-pose map (each scan placed with its exact per-point pose, 2 cm voxels as
@@ -203,6 +204,29 @@ def _dbh_cell(d):
     return f"{d['rmse_cm']:.2f} / {d['bias_cm']:+.2f} / {d['fail_rate_percent']:.1f} ({d['n_matched']})" if d else "-"
 
 
+def rescore(npz_path) -> dict:
+    """DBH scores and trunk spread of the maps of a run saved with ``--save-dir``, with the DBH library as it is now.
+
+    A long run's maps outlive the library it was scored with: this re-scores them (seed-1 site, as ``evaluate_run``)
+    without simulating again. Returns ``{"ours": ..., "truth": ..., "truthwin": ...}`` per saved map, each
+    ``{"dbh": dbh_scores(...), "spread_cm": trunk_spread(...)}``."""
+    from types import SimpleNamespace
+
+    from sim.forest import build_forest
+
+    site = Path(npz_path).name.split("-")[0]
+    data = np.load(npz_path)
+    holder = SimpleNamespace(forest=build_forest(site, 1, build_scene=False))
+    out = {}
+    for m in ("ours", "truth", "truthwin"):
+        if f"{m}_map" in data:
+            points = data[f"{m}_map"]
+            records, _ = dbh_records(points)
+            path = data["ours_path"] if m == "ours" else data["truth_path"]
+            out[m] = {"dbh": dbh_scores(records, holder, path), "spread_cm": trunk_spread(points, holder)}
+    return out
+
+
 def diagnose(npz_path, seeds=(0, 1, 2)) -> None:  # noqa: C901 (a report, read top to bottom)
     """Why DBH fails on one saved run (``--save-dir``): per map (ours, truth-pose, truth-pose in our range window),
     failures by true DBH and by reason, the stems that fail on ours only with their local surface spread and
@@ -361,12 +385,23 @@ def main() -> None:
     parser.add_argument("--jsonl", help="also append each run's figures to this JSON-lines file as it finishes")
     parser.add_argument("--report", help="run nothing: print the tables of the runs in this JSON-lines file")
     parser.add_argument("--diagnose", help="run nothing: why DBH fails on the run saved in this .npz (--save-dir)")
+    parser.add_argument("--rescore", nargs="+", help="run nothing: DBH table rows of runs saved in these .npz (--save-dir), "
+                        "scored with the DBH library as it is now")
     parser.add_argument("--diagnose-seeds", nargs="*", type=int, default=[0, 1, 2], help="DBH RANSAC seeds tried on each map")
     args = parser.parse_args()
     # everything a run imports late, imported now: a library edited during a long grid cannot split versions
     import dbh.estimate, dbh.evaluate, kiss_icp.kiss_icp, slam.evaluation, slam.localmap, slam.trees  # noqa: E401, F401
     if args.diagnose:
         diagnose(args.diagnose, args.diagnose_seeds)
+        return
+    if args.rescore:
+        print("| run | DBH ours: RMSE cm / bias cm / fail % (matched) | DBH truth-pose map, all ranges | "
+              "truth-pose map, ours' range window | trunk spread cm: ours / truth / truth window |\n|---|---|---|---|---|")
+        for path in args.rescore:
+            r = rescore(path)
+            spread = " / ".join(f"{r[m]['spread_cm']:.2f}" if m in r else "-" for m in ("ours", "truth", "truthwin"))
+            print(f"| {Path(path).stem} | " + " | ".join(_dbh_cell(r[m]["dbh"] if m in r else None) for m in ("ours", "truth", "truthwin"))
+                  + f" | {spread} |", flush=True)
         return
     if args.report:
         with open(args.report) as f:

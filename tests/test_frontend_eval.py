@@ -30,3 +30,18 @@ def test_world_points_match_the_simulators_exact_placement(frontend_eval):
     # a wrong time (the sweep's start for every point) is 5-10 cm off at 1 m/s: the check can fail
     scan.times[:] = 0.0
     assert np.abs(frontend_eval.world_points(simulation, scan) - hits.world_points).max() > 0.05
+
+
+@pytest.mark.slow
+def test_rescore_of_a_saved_run_gives_the_runs_own_dbh_scores(frontend_eval, tmp_path):
+    """``--rescore`` re-scores the maps a run saved (``--save-dir``) without simulating again: with the same DBH library
+    it must give the run's own figures, so a later library can be compared on the same maps. 3 s of the young loop."""
+    save = tmp_path / "young-loop-1.0.npz"
+    row = frontend_eval.evaluate_run("young", "loop", 1.0, 3.0, with_peer=False, save=save)
+    again = frontend_eval.rescore(save)
+    assert set(again) == {"ours", "truth", "truthwin"}
+    assert row["truth_dbh"]["n_matched"] >= 5  # trees near the start are measured at all
+    for tag in ("ours", "truth", "truthwin"):
+        for key in ("n_matched", "n_failed", "rmse_cm", "bias_cm"):
+            assert again[tag]["dbh"][key] == row[f"{tag}_dbh"][key]
+        assert again[tag]["spread_cm"] == row[f"{tag}_spread_cm"]
