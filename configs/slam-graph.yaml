@@ -11,7 +11,7 @@ slam:
     use_landmarks: true
     use_loop_closure: true
     icp_information_scale: 0.1
-    icp_factor: drift
+    icp_factor: between
     icp_drift_sigma_m_per_sqrt_m: 0.005
     icp_drift_sigma_rad_per_sqrt_m: 0.003
     icp_drift_floor_m: 0.001

@@ -154,13 +154,15 @@ class GraphConfig(StrictModel):
     """Close loops by matching trunk constellations."""
     icp_information_scale: float = Field(0.1, gt=0, le=1)
     """Scale on the front end's ICP information (ICP information is known to be overconfident)."""
-    icp_factor: Literal["drift", "between"] = "drift"
-    """How the front end's poses enter the graph. ``drift``: each keyframe's scan-to-map pose is an absolute
+    icp_factor: Literal["drift", "between"] = "between"
+    """How the front end's poses enter the graph. ``between`` (default): consecutive poses give a between factor,
+    which treats the step errors as independent. ``drift``: each keyframe's scan-to-map pose is an absolute
     measurement in the front end's map frame ``Z(k)``, with white noise from the registration's information, and
-    that frame drifts as a slow random walk (``icp_drift_*``). ``between``: consecutive poses give a between factor,
-    which treats the step errors as independent; scan-to-map step errors are differences of absolute errors (lag-1
-    autocorrelation -0.5 to -0.9 on the simulated young loop), so ``between`` claims a long-range uncertainty tens
-    of times too large and lets IMU and wheel factors pull the map off."""
+    that frame drifts as a slow random walk (``icp_drift_*``); it models the step errors' correlation (lag-1
+    autocorrelation -0.5 to -0.9 on the simulated young loop) but, with a front end whose heading drifts steadily
+    (0.05 deg/m in ``bench/graph_perf.py``'s 15-minute drive), its position error grows with time (0.35 m median
+    against 0.03 m). With trunks detected in the level frame both give the same APE on the simulated young and
+    mature loops (0.80 / 0.80 cm and 1.44 / 1.48 cm), so ``between`` is the default."""
     icp_drift_sigma_m_per_sqrt_m: float = Field(0.005, gt=0)
     """Random walk of the front end's map frame in translation, m per sqrt(m travelled) (0.005: 5 cm per 100 m)."""
     icp_drift_sigma_rad_per_sqrt_m: float = Field(0.003, gt=0)
