@@ -145,6 +145,7 @@ class PipelineProcess:
         self._lock = threading.Lock()
         self._process: subprocess.Popen | None = None
         self._deferred: list[tuple[str, float, object]] = []  # handle_imu/odom calls not sent yet
+        self._stats: dict | None = None  # the child's stats() as of its last reply, while nothing changed since
         self._errors_lock = threading.Lock()
         self._deferred_errors: Counter = Counter()
         self._conn = None
@@ -176,6 +177,7 @@ class PipelineProcess:
         """Replace a dead child with a fresh pipeline (the caller restores a checkpoint into it)."""
         with self._lock:
             self._shutdown(timeout=1.0)
+            self._stats = None
             self._start()
 
     def close(self, timeout: float = 10.0) -> None:
@@ -209,6 +211,7 @@ class PipelineProcess:
                 self._deferred.clear()
                 raise PipelineDied("the pipeline process is closed")
             batch, self._deferred = self._deferred, []
+            self._stats = None  # any request may change what stats() says
             try:
                 self._conn.send((batch, method, args, kwargs, on_progress is not None))
                 while True:
@@ -231,6 +234,7 @@ class PipelineProcess:
         """IMU/odometry go with the next request (one round trip per scan, not per sample)."""
         with self._lock:
             self._deferred.append((name, t, msg))
+            self._stats = None
             full = len(self._deferred) >= DEFER_MAX
         if full:
             self._call(None)
@@ -272,13 +276,21 @@ class PipelineProcess:
         self._defer("handle_odom", t, msg)
 
     def handle_scan(self, t, msg):
-        return self._call("handle_scan", t, msg)
+        """One round trip: the scan goes over, its ``ScanResult`` and the pipeline's ``stats()`` after it come back."""
+        result, stats = self._call("run", scan_and_stats, t, msg)
+        with self._lock:
+            if not self._deferred:
+                self._stats = stats
+        return result
 
     def trees(self):
         return self._call("trees")
 
     def stats(self) -> dict:
-        return self._call("stats")
+        """The child's counters; those that came back with the last scan when nothing was sent since (no round trip)."""
+        with self._lock:
+            cached = self._stats
+        return dict(cached) if cached is not None else self._call("stats")
 
     def state(self):
         """The whole ``PipelineState`` (every cloud crosses the socket: the service uses ``state_since``)."""
@@ -292,6 +304,11 @@ class PipelineProcess:
 
     def finish(self, on_progress=None, **kwargs):
         return self._call("finish", on_progress=on_progress, **kwargs)
+
+
+def scan_and_stats(pipeline, t, msg):
+    """``pipeline.handle_scan(t, msg)`` and ``pipeline.stats()`` after it (what the service needs per scan)."""
+    return pipeline.handle_scan(t, msg), pipeline.stats()
 
 
 def state_since(pipeline, stored_stamps: list[float]):

@@ -169,3 +169,26 @@ def test_finish_reports_progress_across_the_process_boundary():
         result = pipeline.finish(lambda i, n: progress.append((i, n)), estimate_trees=False)
     assert scans >= 10 and len(result.stamps) > 0
     assert progress and progress[-1][0] == progress[-1][1] > 0  # the map rebuild counted every cloud
+
+
+def test_a_scan_brings_the_stats_back_in_its_own_round_trip():
+    """``stats()`` after ``handle_scan`` is what the child says (no second request), and not once a sample was sent since."""
+    from operator import methodcaller
+
+    from service.process import PipelineProcess
+    from sim.api import simulate_events
+    from treeslam.config import load_config
+
+    config = load_config(overrides={"slam": {"mode": "graph"}})
+    fed = {"imu": 0, "odom": 0, "scan": 0}
+    with PipelineProcess(config) as pipeline:
+        for kind, t, msg in simulate_events(site="young", duration=1.0, seed=1):
+            getattr(pipeline, f"handle_{kind}")(t, msg)
+            fed[kind] += 1
+            if kind == "scan":
+                cached = pipeline.stats()
+                assert cached == pipeline.run(methodcaller("stats"))  # the child's own answer, asked afresh
+                assert (cached["scans"], cached["imu"], cached["odom"]) == (fed["scan"], fed["imu"], fed["odom"])
+            else:
+                assert pipeline.stats()[kind] == fed[kind]  # a deferred sample drops the cached stats
+    assert fed["scan"] >= 5
