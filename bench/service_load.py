@@ -198,6 +198,8 @@ def main() -> int:
             feeder_session = open_session(loopback_session(connect=[port]))
             time.sleep(3.0)
 
+            feed_seconds: list[float] = []  # how long publishing the drive took (10 Hz needs its own duration)
+
             def feed() -> None:
                 wall0, t0 = time.monotonic(), drive[0][0]
                 for t, key, payload in drive:
@@ -205,6 +207,7 @@ def main() -> int:
                     if delay > 0:
                         time.sleep(delay)
                     feeder_session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                feed_seconds.append(time.monotonic() - wall0)
 
             deadline = time.monotonic() + 30.0  # a loaded machine starts the service late: wait for its alive token
             while time.monotonic() < deadline and not list(feeder_session.liveliness().get(f"{prefix}/alive", timeout=2.0)):
@@ -257,7 +260,8 @@ def main() -> int:
     print(
         f"{'ingest':>22}: scans published={n_scans}, received={status.get('received', {}).get('lidar')}, "
         f"handled={handled.get('lidar')}, dropped={status.get('dropped_scans')}, rejected={status.get('rejected')}, "
-        f"worker busy {status.get('worker_busy_s')} s"
+        f"worker busy {status.get('worker_busy_s')} s; the drive was published in "
+        f"{feed_seconds[0] if feed_seconds else float('nan'):.1f} s (real time: {(drive[-1][0] - drive[0][0]):.1f} s)"
     )
     handled_scans = max(int(handled.get("lidar") or 0), 1)
     print(f"{'CPU during the drive':>22}: " + ", ".join(f"{k} {v / wall:.2f} cores" for k, v in cpu.items())
