@@ -178,6 +178,7 @@ slam:
       merge_distance_m: 0.15
       submap_frames: 5
       detect_in_level_frame: true
+      axis_point_at_origin_height: true
     loop:
       search_radius_m: 20.0
       min_keyframe_gap: 30
@@ -192,6 +193,7 @@ slam:
       relinearize_skip: 10
       extra_iterations: 0
       loop_iterations: 3
+      window_s: 120.0
 service:
   vehicle: husky
   prefix: null
@@ -212,7 +214,7 @@ service:
     odom_key: null
     max_payload_bytes: 16777216
   queues:
-    lidar_ring: 4
+    lidar_ring: 10
     inertial_warn_depth: 20000
     sync_timeout_s: 0.25
   state:

@@ -62,6 +62,7 @@ slam:
       merge_distance_m: 0.15
       submap_frames: 5
       detect_in_level_frame: true
+      axis_point_at_origin_height: true
     loop:
       search_radius_m: 20.0
       min_keyframe_gap: 30
@@ -76,3 +77,4 @@ slam:
       relinearize_skip: 10
       extra_iterations: 0
       loop_iterations: 3
+      window_s: 120.0

@@ -6,7 +6,11 @@ The front end's pose at each keyframe is measured in its own slowly drifting map
 frame Z(k) (its information; translations times the shared scale S(0)); between
 consecutive keyframes: the random walk of Z, wheel odometry (skid-steer noise) and
 IMU preintegration (CombinedImuFactor). Trunk sightings share a range bias D(0).
-ISAM2 gets only the new factors and values at each keyframe. Non-keyframe
+ISAM2 gets only the new factors and values at each keyframe; keyframe states older
+than ``isam2.window_s`` are marginalised (``ISAM2.marginalizeLeaves``; landmarks, S and D
+stay), which bounds the update time; each keyframe reads back only the recent poses,
+the landmarks, S and D, and the whole trajectory is read lazily (``trajectory()``,
+``keyframes()``, ``state()``). Non-keyframe
 poses are their keyframe's optimised pose times the front end's relative
 motion (scaled by S(0)). Every factor that cannot be added is counted in ``skipped_factors``
 with its reason, and the graph always stays connected.
@@ -36,6 +40,11 @@ from slam.types import ImuSample, OdomSample, TreeRecord
 from treeslam.geometry import interpolate_poses, invert_se3, se3_from_quat, transform_points
 
 log = logging.getLogger(__name__)
+
+RECENT_KEYFRAMES = 16
+"""Keyframe poses read back from ISAM2 after every update (at least; and ``landmark.prune_after_keyframes`` + 2):
+what the next keyframe's guess, the tentative landmarks' observations and the frame poses need. The rest are
+read when the trajectory is asked for."""
 
 
 def level_frame(T_world_base: np.ndarray) -> np.ndarray:
@@ -120,7 +129,15 @@ class GraphBackend:
         params.setRelinearizeThreshold(graph_config.isam2.relinearize_threshold)
         params.relinearizeSkip = graph_config.isam2.relinearize_skip
         self.isam = gtsam.ISAM2(params)
-        self.estimate = gtsam.Values()
+        self._map_keys: list[int] = []  # keys never marginalised: landmarks, S(0), D(0)
+        self._kf_keys: list[list[int]] = []  # the state keys (X, V, B, Z) each keyframe brought
+        # with a window: the elimination-order group of every live key (see _solver_update); None: no window
+        self._groups = gtsam.KeyGroupMap() if graph_config.isam2.window_s is not None else None
+        self._live_slots: list[int] = []  # the quarter-window time slots of the live keyframes, oldest first
+        self._first_live_kf = 0  # keyframes before this one are marginalised; their poses are frozen in _kf_opt
+        self._kf_synced = True  # every live keyframe pose in _kf_opt is ISAM2's current estimate
+        self._recent_keyframes = max(RECENT_KEYFRAMES, graph_config.landmark.prune_after_keyframes + 2)
+        self._icp_scale_value, self._range_bias_value = 1.0, 0.0
         self._rng = np.random.default_rng(seed)
         # keyframes
         self._kf_stamps: list[float] = []
@@ -133,7 +150,8 @@ class GraphBackend:
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=graph_config.landmark.submap_frames)
         self.skipped: Counter = Counter()
         self.counters: Counter = Counter()
-        self.update_seconds: list[float] = []
+        self.update_seconds: list[float] = []  # per keyframe: ISAM2 update(s) and reading the estimate back
+        self.keyframe_seconds: list[float] = []  # per keyframe: everything (factors, landmarks, loop search, solve)
         self._imu_inconsistent_run = 0
         self._imu_disabled_reason = ""
         self._last_loop_kf = -10**9
@@ -191,7 +209,12 @@ class GraphBackend:
 
     def icp_scale(self) -> float:
         """The estimated scale of the front end's translations (1 when not estimated)."""
-        return float(self.estimate.atVector(S(0))[0]) if self.estimate.exists(S(0)) else 1.0
+        return self._icp_scale_value
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        """ISAM2's full current estimate (live states and landmarks; computed on each read)."""
+        return self.isam.calculateEstimate()
 
     def _scaled(self, T_rel: np.ndarray) -> np.ndarray:
         """Front-end relative motion(s) (4,4) or (N,4,4) with the translation times the estimated ICP scale."""
@@ -212,6 +235,13 @@ class GraphBackend:
         self.skipped[f"{kind}:{reason}"] += 1
 
     def _add_keyframe(self, frame: Frame, T_front: np.ndarray, stamp: float) -> list[TreeRecord]:
+        started = time.perf_counter()
+        try:
+            return self._add_keyframe_timed(frame, T_front, stamp)
+        finally:
+            self.keyframe_seconds.append(time.perf_counter() - started)
+
+    def _add_keyframe_timed(self, frame: Frame, T_front: np.ndarray, stamp: float) -> list[TreeRecord]:
         cfg = self.config
         k = len(self._kf_stamps)
         graph = gtsam.NonlinearFactorGraph()
@@ -254,15 +284,15 @@ class GraphBackend:
         if cfg.use_landmarks:
             changed_ids, loop_closed = self._landmark_factors(k, guess, stamp, graph, values)
         started = time.perf_counter()
-        self.isam.update(graph, values)
+        self._solver_update(graph, values)
         for _ in range(cfg.isam2.extra_iterations):
-            self.isam.update()
+            self._solver_update()
         for _ in range(cfg.isam2.loop_iterations if loop_closed else 0):
             # a closure moves much of the map: relinearise now (robust weights follow the new residuals)
-            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True)
-        self.estimate = self.isam.calculateEstimate()
-        self.update_seconds.append(time.perf_counter() - started)
+            self._solver_update(force_relinearize=True)
+        self._marginalise_old_states(stamp)
         self._refresh()
+        self.update_seconds.append(time.perf_counter() - started)
         if cfg.use_landmarks:
             changed_ids |= self._merge_duplicates(k)
         self.counters["keyframes"] += 1
@@ -287,7 +317,7 @@ class GraphBackend:
             step = float(np.linalg.norm(rel_front[:3, 3]))
             drift = self.noise.icp_drift(step, T_front) if icp_ok else self.noise.fallback_between()
             graph.add(gtsam.BetweenFactorPose3(Z(prev), Z(k), gtsam.Pose3(), drift))
-            values.insert(Z(k), self.estimate.atPose3(Z(prev)))
+            values.insert(Z(k), self.isam.calculateEstimatePose3(Z(prev)))
         if not cfg.use_icp:
             self._skip("icp", "disabled")
         elif not icp_ok:
@@ -317,7 +347,8 @@ class GraphBackend:
                 guess = T_prev @ rel_odom
         if cfg.use_imu:
             velocity_guess = (guess[:3, 3] - T_prev[:3, 3]) / max(dt, 1e-3)
-            bias_prev = self.estimate.atConstantBias(B(prev)) if self.estimate.exists(B(prev)) else gtsam.imuBias.ConstantBias()
+            bias_prev = (self.isam.calculateEstimateConstantBias(B(prev)) if self.isam.valueExists(B(prev))
+                         else gtsam.imuBias.ConstantBias())
             added = False
             if not use_imu:
                 self.imu.integrate(t0, stamp, bias_prev)
@@ -327,7 +358,7 @@ class GraphBackend:
                 if pre.measurements is None:
                     self._skip("imu", pre.reason)
                 else:
-                    v_prev = self.estimate.atVector(V(prev)) if self.estimate.exists(V(prev)) else velocity_guess
+                    v_prev = self.isam.calculateEstimateVector(V(prev)) if self.isam.valueExists(V(prev)) else velocity_guess
                     pose_pred, v_pred = predict(pre.measurements, T_prev, v_prev, bias_prev)
                     if self._imu_consistent(pose_pred, guess, dt):
                         graph.add(imu_factor(X(prev), V(prev), X(k), V(k), B(prev), B(k), pre.measurements))
@@ -340,7 +371,10 @@ class GraphBackend:
                 self.counters["imu_factors"] += 1
             elif not self.counters["imu_factors"] and not self._roll_pitch_anchored:
                 # the first pose's roll and pitch were left to the IMU's gravity: with no IMU factor yet, pin them
-                graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(self._x0_initial), self.noise.prior_pose()))
+                # (the oldest pose still in the window, if the first one has left it)
+                first = self._first_live_kf
+                anchor = self._x0_initial if first == 0 else self._kf_opt[first]
+                graph.add(gtsam.PriorFactorPose3(X(first), pose3_from_matrix(anchor), self.noise.prior_pose()))
                 self._roll_pitch_anchored = True
             if not added:
                 graph.add(gtsam.BetweenFactorVector(V(prev), V(k), np.zeros(3), self.noise.velocity_between(dt)))
@@ -439,13 +473,16 @@ class GraphBackend:
         if detections:
             T_base_det = invert_se3(T_front) @ T_det_front
             points_det = np.array([np.asarray(d.point_base, float) for d in detections])
+            heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
+            if cfg.landmark.axis_point_at_origin_height:  # no lever arm from roll/pitch to the sighting (config.py)
+                heights = heights - points_det[:, 2]
+                points_det[:, 2] = 0.0
             points = transform_points(T_base_det, points_det)  # the axis points in the base frame
             radii = np.array([float(d.radius) for d in detections])
             R2 = (guess @ T_base_det)[:2, :2]
             cov_det = np.stack([self.noise.landmark_covariance(d.covariance_xy, p) for d, p in zip(detections, points_det)])
             cov_world = np.einsum("ij,djk,lk->dil", R2, cov_det, R2)
             world = transform_points(guess, points)
-            heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
             ids = lmap.associate(world[:, :2], cov_world, radii, guess[:2, 3], cfg.landmark.sigma_xy_m)
             for i in range(len(detections)):
                 lm = lmap.landmarks[ids[i]] if ids[i] >= 0 else lmap.new_landmark(world[i, :2])
@@ -470,6 +507,13 @@ class GraphBackend:
         bias_key = D(0) if self.config.estimate_trunk_range_bias else None
         return trunk_factor(X(k), L(landmark_id), obs.point_base, self.noise.landmark(obs.covariance_world), bias_key)
 
+    def _add_trunk_factor(self, graph: gtsam.NonlinearFactorGraph, landmark_id: int, obs: Observation) -> None:
+        """The observation's factor, unless its keyframe has left the window (then counted as skipped)."""
+        if obs.keyframe < self._first_live_kf:
+            self._skip("landmarks", "observation_before_window")
+            return
+        graph.add(self._trunk_factor(obs.keyframe, landmark_id, obs))
+
     def _observed_xy(self, lm: Landmark) -> np.ndarray:
         """World-plane position of a landmark from its observations and the current keyframe poses."""
         poses = self._kf_opt[[o.keyframe for o in lm.observations]]
@@ -491,7 +535,7 @@ class GraphBackend:
         lm.confirmed = lm.in_graph = True
         values.insert(L(lm.landmark_id), lm.xy.copy())
         for obs in lm.observations:
-            graph.add(self._trunk_factor(obs.keyframe, lm.landmark_id, obs))
+            self._add_trunk_factor(graph, lm.landmark_id, obs)
 
     def _merge(self, keep: Landmark, merged: Landmark, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """``merged`` is the same trunk as ``keep``: tie them in the graph; later sightings go to ``keep``."""
@@ -500,7 +544,7 @@ class GraphBackend:
             graph.add(landmark_merge_factor(L(keep.landmark_id), L(merged.landmark_id), noise))
         elif keep.in_graph:
             for obs in merged.observations:
-                graph.add(self._trunk_factor(obs.keyframe, keep.landmark_id, obs))
+                self._add_trunk_factor(graph, keep.landmark_id, obs)
         merged.merged_into = keep.landmark_id
         keep.observations = sorted(keep.observations + merged.observations, key=lambda o: o.keyframe)
         self.landmarks.merged += 1
@@ -512,8 +556,7 @@ class GraphBackend:
         graph = gtsam.NonlinearFactorGraph()
         for keep, merged in pairs:
             self._merge(self.landmarks.landmarks[keep], self.landmarks.landmarks[merged], graph, gtsam.Values())
-        self.isam.update(graph, gtsam.Values())
-        self.estimate = self.isam.calculateEstimate()
+        self._solver_update(graph, gtsam.Values())
         self._refresh()
         self.counters["landmarks_merged_duplicates"] += len(pairs)
         return {keep for keep, _ in pairs}
@@ -548,19 +591,117 @@ class GraphBackend:
                  k, len(attempt.match.pairs), attempt.match.rms_m)
         return True
 
+    # --- solver ---------------------------------------------------------------------------------
+    def _slot(self, stamp: float) -> int:
+        """Index of the quarter-window time slot of ``stamp`` (s); keyframe states leave the window a slot at a time."""
+        return int(np.floor(stamp / (self.config.isam2.window_s / 4.0)))
+
+    def _age_group(self, k: int) -> int:
+        """Elimination-order group of keyframe k's states: the rank of its time slot among the live ones
+        (the map keys' group is the number of live slots: last)."""
+        return self._live_slots.index(self._slot(self._kf_stamps[k]))
+
+    def _rebuild_groups(self) -> None:
+        """The elimination-order group of every live key, after the live slots changed."""
+        self._groups = gtsam.KeyGroupMap()
+        for k in range(self._first_live_kf, len(self._kf_keys)):
+            group = self._age_group(k)
+            for key in self._kf_keys[k]:
+                self._groups.insert2(key, group)
+        for key in self._map_keys:
+            self._groups.insert2(key, len(self._live_slots))
+
+    def _solver_update(self, graph: gtsam.NonlinearFactorGraph | None = None, values: gtsam.Values | None = None,
+                       force_relinearize: bool = False) -> None:
+        """ISAM2 update; new keys are filed as map keys (L, S, D) or the last keyframe's states.
+
+        With a window, every update constrains the elimination order by age (GTSAM's constrained COLAMD over the
+        re-eliminated variables): the states of older time slots first, the map keys last. Every subtree of the
+        Bayes tree then holds only states as old as its root or older, so that the oldest slot's states are
+        leaves when it leaves the window (``ISAM2.marginalizeLeaves`` needs that). COLAMD takes group numbers only
+        up to the number of variables it orders, so as many of the newest states as there are groups are re-eliminated.
+        """
+        graph = gtsam.NonlinearFactorGraph() if graph is None else graph
+        values = gtsam.Values() if values is None else values
+        if len(self._kf_keys) < len(self._kf_stamps):
+            self._kf_keys.append([])
+            if self._groups is not None and self._slot(self._kf_stamps[-1]) not in self._live_slots:
+                self._live_slots.append(self._slot(self._kf_stamps[-1]))
+                self._rebuild_groups()
+        for key in values.keys():
+            if chr(gtsam.Symbol(key).chr()) in "lsd":
+                self._map_keys.append(key)
+                if self._groups is not None:
+                    self._groups.insert2(key, len(self._live_slots))
+            else:
+                self._kf_keys[-1].append(key)
+                if self._groups is not None:
+                    self._groups.insert2(key, self._age_group(len(self._kf_keys) - 1))
+        if self._groups is None:
+            self.isam.update(graph, values, [], None, None, None, force_relinearize)
+            return
+        # COLAMD takes group numbers up to the number of variables it orders: re-eliminate at least that many
+        marked, n = gtsam.KeyList(), 0
+        for keys in reversed(self._kf_keys):
+            for key in keys:
+                marked.push_back(key)
+            n += len(keys)
+            if n >= len(self._live_slots):
+                break
+        self.isam.update(graph, values, [], self._groups, None, marked, force_relinearize)
+
+    def _marginalise_old_states(self, stamp: float) -> None:
+        """Marginalise the states of the time slot (a quarter window) that has left ``isam2.window_s`` before ``stamp`` (s).
+
+        ``ISAM2.marginalizeLeaves`` replaces them by a linear marginal on what they touched (the elimination order
+        kept them leaves, see ``_solver_update``); their poses keep their last estimate; landmarks, S(0), D(0) stay.
+        """
+        window = self.config.isam2.window_s
+        if window is None:
+            return
+        slot = window / 4.0
+        newest = self._slot(self._kf_stamps[-1])
+        left = False
+        while len(self._live_slots) > 1 and self._live_slots[0] != newest and (self._live_slots[0] + 1) * slot < stamp - window:
+            stop = int(np.searchsorted(self._kf_stamps, (self._live_slots[0] + 1) * slot, side="left"))
+            self._read_poses(self._first_live_kf, stop)
+            leaving = gtsam.KeyList()
+            for k in range(self._first_live_kf, stop):
+                for key in self._kf_keys[k]:
+                    leaving.push_back(key)
+            self.isam.marginalizeLeaves(leaving)
+            self._first_live_kf = stop
+            self._live_slots.pop(0)
+            self.counters["marginalisations"] += 1
+            left = True
+        if left:
+            self._rebuild_groups()
+
+    def _read_poses(self, start: int, stop: int) -> None:
+        """Keyframe poses ``start:stop`` (live ones) from ISAM2 into ``_kf_opt``."""
+        for k in range(start, stop):
+            self._kf_opt[k] = self.isam.calculateEstimatePose3(X(k)).matrix()
+
+    def _sync_poses(self) -> None:
+        """Every live keyframe pose from ISAM2 (after a loop closure the whole window may have moved)."""
+        if not self._kf_synced:
+            self._read_poses(self._first_live_kf, max(len(self._kf_stamps) - self._recent_keyframes, 0))
+            self._kf_synced = True
+
     # --- results --------------------------------------------------------------------------------
     def _refresh(self) -> None:
-        """Copy the ISAM2 estimate into numpy: keyframe poses and landmark positions."""
-        # every Pose3 of the estimate, by key: X(0..n-1) come before the front end's frames Z(.) ('x' < 'z')
-        rows = gtsam.utilities.extractPose3(self.estimate)[: len(self._kf_stamps)]
-        poses = np.zeros((len(rows), 4, 4))
-        poses[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
-        poses[:, :3, 3] = rows[:, 9:12]
-        poses[:, 3, 3] = 1.0
-        self._kf_opt = poses
+        """Read back what the next keyframe needs: the recent keyframe poses, the landmarks, S(0) and D(0)."""
+        n = len(self._kf_stamps)
+        start = max(self._first_live_kf, n - self._recent_keyframes)
+        self._read_poses(start, n)
+        self._kf_synced = start == self._first_live_kf
+        if self.isam.valueExists(S(0)):
+            self._icp_scale_value = float(self.isam.calculateEstimateVector(S(0))[0])
+        if self.isam.valueExists(D(0)):
+            self._range_bias_value = float(self.isam.calculateEstimateVector(D(0))[0])
         for lm in self.landmarks.landmarks.values():
             if lm.in_graph:
-                lm.xy = np.asarray(self.estimate.atPoint2(L(lm.landmark_id)))
+                lm.xy = np.asarray(self.isam.calculateEstimatePoint2(L(lm.landmark_id)))
             elif lm.merged_into is None:
                 lm.xy = self._observed_xy(lm)
 
@@ -586,11 +727,13 @@ class GraphBackend:
         """Stamps (N,) and optimised poses (N,4,4) of every frame."""
         if not self._frame_stamps:
             return np.zeros(0), np.zeros((0, 4, 4))
+        self._sync_poses()
         poses = np.einsum("nij,njk->nik", self._kf_opt[np.asarray(self._frame_kf)], self._scaled(np.stack(self._frame_rel)))
         return np.asarray(self._frame_stamps), poses
 
     def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps (K,) and optimised poses (K,4,4) of the keyframes."""
+        """Stamps (K,) and optimised poses (K,4,4) of the keyframes (marginalised ones: their last estimate)."""
+        self._sync_poses()
         return np.asarray(self._kf_stamps), self._kf_opt.copy()
 
     def _tree_record(self, lm: Landmark) -> TreeRecord:
@@ -614,10 +757,14 @@ class GraphBackend:
         out["landmarks_merged"] = self.landmarks.merged
         out.setdefault("loop_closures", 0)
         out["icp_scale"] = self.icp_scale()
-        out["trunk_range_bias_m"] = float(self.estimate.atVector(D(0))[0]) if self.estimate.exists(D(0)) else 0.0
+        out["trunk_range_bias_m"] = self._range_bias_value
+        out["keyframes_marginalised"] = self._first_live_kf
         for key, n in self.skipped.items():
             out["skipped_factor_" + key.replace(":", "_")] = n
         if self.update_seconds:
             out["isam2_update_ms_median"] = 1e3 * float(np.median(self.update_seconds))
             out["isam2_update_ms_p99"] = 1e3 * float(np.percentile(self.update_seconds, 99))
+        if self.keyframe_seconds:
+            out["keyframe_ms_median"] = 1e3 * float(np.median(self.keyframe_seconds))
+            out["keyframe_ms_p99"] = 1e3 * float(np.percentile(self.keyframe_seconds, 99))
         return out

@@ -161,7 +161,7 @@ def graph_state(backend: "GraphBackend") -> GraphState:
         version=GRAPH_STATE_VERSION, seed=backend._seed, imu=log.imu.array(), odom=log.odom.array(),
         frames=log.frames.array(), frame_status=list(log.frame_status), frame_reason=list(log.frame_reason),
         detections=list(log.detections), recent=[(T.copy(), _compact(cloud)) for T, cloud in backend._recent],
-        keyframe_poses=backend._kf_opt.copy(), update_seconds=list(backend.update_seconds),
+        keyframe_poses=backend.keyframes()[1], update_seconds=list(backend.update_seconds),
     )
 
 
@@ -207,7 +207,7 @@ def restore_graph(backend: "GraphBackend", state: GraphState) -> None:
     log.frame_status, log.frame_reason = list(state.frame_status), list(state.frame_reason)
     if left:
         raise StateError(f"the graph replay used {len(state.detections) - left} of {len(state.detections)} recorded detections")
-    saved, replayed = state.keyframe_poses, backend._kf_opt
+    saved, replayed = state.keyframe_poses, backend.keyframes()[1]
     if saved.shape != replayed.shape or (len(saved) and np.max(np.abs(saved[:, :3, 3] - replayed[:, :3, 3])) > REPLAY_TOLERANCE_M):
         raise StateError("the replayed graph differs from the checkpoint (another graph config or version?)")
     backend._recent.clear()

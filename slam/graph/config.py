@@ -103,6 +103,11 @@ class LandmarkConfig(StrictModel):
     """Detect trunks in the keyframe's gravity-level frame (the estimated roll and pitch removed), not its base
     frame: the detector takes z for the stems' direction, and on the young site's 30 % slope the base frame tilts
     them by 17 deg (half of the sightings then landed > 25 cm from any true stem)."""
+    axis_point_at_origin_height: bool = True
+    """Measure each trunk at its breast-height axis point moved vertically to the height of the detection frame's
+    origin (the base), not at breast height: the sighting's world (x, y) then does not move with the keyframe's
+    roll and pitch, through which the sightings' own errors (a range bias that differs between thin and thick
+    stems) tilted the map on the mixed loop (APE 4.27 -> 1.43 cm, docs/slam-graph.md)."""
 
 
 class LoopConfig(StrictModel):
@@ -137,6 +142,13 @@ class Isam2Config(StrictModel):
     """Extra ISAM2 updates without new factors after every keyframe."""
     loop_iterations: int = Field(3, ge=0)
     """Forced-relinearisation ISAM2 updates after a loop closure (the robust weights follow the residuals)."""
+    window_s: float | None = Field(120.0, gt=0)
+    """Keyframe states (X, V, B, Z) older than this, seconds, are marginalised (``ISAM2.marginalizeLeaves``, a
+    quarter window at a time, so a state lives 1-1.25 windows); the landmarks, ``S(0)`` and ``D(0)`` stay, so a
+    loop still closes on the old trunks, and a marginalised pose keeps its last estimate. Bounds the update time
+    (the same trunks seen on every lap tie all the laps' poses together otherwise). The default holds one lap of
+    the simulated plots (104-114 s at 1 m/s), which then come out as with full smoothing. ``null``: keep every
+    state (full smoothing)."""
 
 
 class GraphConfig(StrictModel):
