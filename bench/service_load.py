@@ -158,6 +158,7 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of simulated drive (and of queries)")
     parser.add_argument("--site", default="young")
     parser.add_argument("--mode", choices=["graph", "icp"], default=None, help="slam.mode of the service (default: the config's)")
+    parser.add_argument("--ring", type=int, default=None, help="service.queues.lidar_ring (default: the config's)")
     parser.add_argument("--peer-seconds", type=float, default=3.0, help="seconds of the bare-queryable peer run")
     args = parser.parse_args()
     if not (0 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
@@ -191,9 +192,11 @@ def main() -> int:
             "service:\n"
             f"  session: {{mode: peer, listen: ['tcp/127.0.0.1:{port}'], multicast_scouting: false}}\n"
             f"  state: {{dir: '{tmp / 'state'}'}}\n"
+            + (f"  queues: {{lidar_ring: {args.ring}}}\n" if args.ring else "")
             + (f"slam: {{mode: {args.mode}}}\n" if args.mode else "")
         )
-        service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO, stderr=subprocess.PIPE)
+        service_log = open(tmp / "service.log", "wb")  # a file, not an unread pipe: a full pipe would block the service's logging
+        service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO, stderr=service_log)
         try:
             feeder_session = open_session(loopback_session(connect=[port]))
             time.sleep(3.0)
@@ -236,6 +239,8 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 service.kill()
                 service.wait()
+            service_log.close()
+            errors_logged = [line for line in (tmp / "service.log").read_text(errors="replace").splitlines() if " ERROR " in line or "Traceback" in line]
 
         # peer: a bare queryable replying the same bytes a service reply carries, same clients and rate
         peer_port = free_tcp_port()
@@ -251,7 +256,8 @@ def main() -> int:
 
     sent = int(args.clients * int(args.duration * args.qps))
     mode = args.mode or config.slam.mode
-    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz; slam.mode {mode}")
+    ring = args.ring or config.service.queues.lidar_ring
+    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz; slam.mode {mode}; lidar ring {ring}")
     service_fig = _figures("treeslam service", lat, sent, errors, timeouts)
     peer_fig = _figures("bare zenoh queryable", peer_lat, int(args.clients * int(args.peer_seconds * args.qps)), peer_err, peer_to)
     if service_fig["median_ms"] and peer_fig["median_ms"] and peer_fig["p99_ms"]:
@@ -263,6 +269,11 @@ def main() -> int:
         f"worker busy {status.get('worker_busy_s')} s; the drive was published in "
         f"{feed_seconds[0] if feed_seconds else float('nan'):.1f} s (real time: {(drive[-1][0] - drive[0][0]):.1f} s)"
     )
+    latency = status.get("scan_latency_ms") or {}
+    print(f"{'scan latency (ms)':>22}: " + "; ".join(f"{k} {v['median']:g} / {v['p99']:g} / {v['max']:g}" for k, v in latency.items())
+          + " (median / p99 / max)")
+    if errors_logged:
+        print(f"{'service errors':>22}: {len(errors_logged)} lines, first: {errors_logged[0][:200]}")
     handled_scans = max(int(handled.get("lidar") or 0), 1)
     print(f"{'CPU during the drive':>22}: " + ", ".join(f"{k} {v / wall:.2f} cores" for k, v in cpu.items())
           + f" over {wall:.1f} s; the child {1e3 * cpu['pipeline child'] / handled_scans:.1f} ms CPU per handled scan"

@@ -12,7 +12,7 @@ service:
     key_style: bridge_ros2dds
     max_payload_bytes: 16777216
   queues:
-    lidar_ring: 4
+    lidar_ring: 10
     sync_timeout_s: 0.25
   state:
     dir: state

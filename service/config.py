@@ -75,8 +75,10 @@ class InputConfig(StrictModel):
 class QueueConfig(StrictModel):
     """Bounded hand-over from Zenoh callbacks to the one worker thread."""
 
-    lidar_ring: int = Field(4, ge=1, le=1000)
-    """Scans waiting for the worker; when full the oldest is dropped (and counted). 4 = 0.4 s at 10 Hz."""
+    lidar_ring: int = Field(10, ge=1, le=1000)
+    """Scans waiting for the worker; when full the oldest is dropped (and counted). 10 = 1 s at 10 Hz: a graph
+    keyframe (trunk detection, ISAM2) takes the pipeline 0.2-0.4 s, a normal scan 40-60 ms, so a backlog
+    drains at about 0.5 s per second and two close spikes fit (``docs/service.md``, "Dropped scans")."""
     inertial_warn_depth: int = Field(20000, ge=1)
     """IMU/odometry are never dropped; above this depth (messages) the status reports a backlog warning."""
     sync_timeout_s: float = Field(0.25, ge=0.0, le=5.0)

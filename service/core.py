@@ -17,7 +17,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from service.ingest import IngestQueues, Worker
-from service.process import PipelineDied, live_trees, run_on, state_since
+from service.process import PipelineDied, checkpoint_to, live_trees, live_trees_start, run_on
 from service.state import ServiceState
 from service.trees import TreeStore
 from slam.types import TreeRecord
@@ -127,6 +127,9 @@ class ServiceCore:
         self._last_stamp = 0.0
         self._scans_since_checkpoint = 0
         self._lock = threading.Lock()
+        self._checkpoint_pending = False
+        self._live_trees_pending = False
+        self.checkpoint_errors = 0
         self.state = ServiceState(state_dir) if state_dir else None
         if self.state is not None:
             self._restore()
@@ -167,6 +170,7 @@ class ServiceCore:
         if respawn is None:
             return
         respawn()
+        self._checkpoint_pending = self._live_trees_pending = False  # the dead child's jobs died with it (a checkpoint is rolled back)
         if self.state is not None:
             self._restore_pipeline(self.state.load())
         else:
@@ -198,8 +202,10 @@ class ServiceCore:
         self.pose_seq += 1
         pose = pose_payload(result.stamp, result.T_world_base, result.status, result.reason, self.pose_seq)
         self.last_pose = pose
-        self.pipeline_stats = dict(self.pipeline.stats())
+        scan_stats = getattr(self.pipeline, "scan_stats", None)  # as of this scan, even with the next one in flight
+        self.pipeline_stats = dict(scan_stats() if scan_stats is not None else self.pipeline.stats())
         self._scans_since_live_trees += 1
+        self._take_job_reports()
         changed = list(result.trees_changed)
         if changed:
             self.publish_trees(changed)
@@ -215,23 +221,44 @@ class ServiceCore:
         than a fifth of the worker's time however large the map grows.
         """
         interval = self.service.live_trees_interval_s
-        if not interval or not self.listeners or self.config.slam.mode == "graph" or not self._scans_since_live_trees:
+        if not interval or not self.listeners or self.config.slam.mode == "graph" or not self._scans_since_live_trees or self._live_trees_pending:
             return False
         return time.monotonic() - self._last_live_trees >= max(interval, 4.0 * self._live_trees_cost)
 
-    def refresh_trees_from_map(self) -> list[dict]:
-        """icp mode: DBH on the map so far; publish new or changed trees (ids kept by nearest stem)."""
-        start = time.monotonic()
-        try:
-            return self._refresh_trees_from_map()
-        finally:
-            self._last_live_trees = time.monotonic()
-            self._live_trees_cost = self._last_live_trees - start
-            self._scans_since_live_trees = 0
+    def refresh_trees_from_map(self, wait: bool = False) -> list[dict]:
+        """icp mode: DBH on the map so far; publish new or changed trees (ids kept by nearest stem).
 
-    def _refresh_trees_from_map(self) -> list[dict]:
+        A pipeline in its own process runs it as a background job on a copy of its map (``live_trees_start``:
+        seconds of DBH on a large map would stall the scans); the trees are published when its report
+        comes back with a later scan, and this returns []. ``wait`` (or an in-process pipeline): here and now.
+        """
         current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
-        found, n_points = run_on(self.pipeline, live_trees, self.config, current)  # in the pipeline's process
+        self._scans_since_live_trees = 0
+        if not wait and hasattr(self.pipeline, "take_job_reports"):
+            self._live_trees_pending = bool(run_on(self.pipeline, live_trees_start, self.config, current))
+            return []
+        start = time.monotonic()
+        found = run_on(self.pipeline, live_trees, self.config, current)
+        return self._live_trees_done(found, time.monotonic() - start)
+
+    def _take_job_reports(self) -> None:
+        """Act on the pipeline process's background jobs that finished (checkpoints, live trees)."""
+        take = getattr(self.pipeline, "take_job_reports", None)
+        for report in take() if take is not None else []:
+            if report["kind"] == "checkpoint":
+                self._checkpoint_done(report)
+            elif report["error"] is not None:
+                self._live_trees_pending = False
+                log.warning("live trees failed: %s", report["error"])
+            else:
+                self._live_trees_done(report["value"], report["seconds"])
+
+    def _live_trees_done(self, found_and_points, seconds: float) -> list[dict]:
+        """Publish the trees a live-tree run found that are new or changed; the next waits 4x ``seconds``."""
+        self._live_trees_pending = False
+        self._last_live_trees = time.monotonic()
+        self._live_trees_cost = seconds
+        found, n_points = found_and_points
         if not n_points:
             return []
         found = [replace(t, updated_at=self._last_stamp) for t in found]
@@ -254,30 +281,53 @@ class ServiceCore:
         return self._records(trees)
 
     def _maybe_checkpoint(self, force: bool = False) -> None:
+        """Every ``checkpoint_interval_s`` (and at ``stop``): checkpoint the pipeline into the state file.
+
+        A pipeline in its own process writes the checkpoint itself, on a thread of its own
+        (``service.process.checkpoint_to``): the worker only sends the request, the map clouds never
+        cross the socket, and the scans go on while it is written; its report comes back with a later
+        scan. An in-process pipeline (and the last checkpoint at ``stop``) writes before returning.
+        """
         if self.state is None:
             return
-        # at least 10x the last checkpoint's duration apart: checkpoints never take over 10% of the worker
+        self._take_job_reports()
+        # at least 10x the last checkpoint's duration apart: checkpoints never take over 10% of the time
         wait = max(self.service.state.checkpoint_interval_s, 10.0 * (self.state.last_checkpoint_s or 0.0))
-        due = time.monotonic() - self._last_checkpoint >= wait
+        due = time.monotonic() - self._last_checkpoint >= wait and not self._checkpoint_pending
         if not (force or (due and self._scans_since_checkpoint)):
             return
+        self.worker.drain()  # the checkpoint holds every scan sent: their results (and _last_stamp) come first
         self._last_checkpoint = time.monotonic()
         self._scans_since_checkpoint = 0
-        pipeline_state = None
-        if self._can_checkpoint and hasattr(self.pipeline, "state"):
-            try:
-                # only the map clouds the state file lacks cross the pipe (service.state.CloudTail)
-                pipeline_state = run_on(self.pipeline, state_since, self.state.cloud_stamps)
-            except PipelineDied:
-                raise
-            except Exception as exc:  # e.g. a back end without state(): keep the trees, say so once
-                self._can_checkpoint = False
-                log.warning("the pipeline cannot checkpoint (%s): a restart will map afresh (published trees are kept)", exc)
-        if pipeline_state is not None:
-            seconds = self.state.checkpoint(pipeline_state, self._last_stamp, self._meta())
-            log.info("checkpoint at %.3f took %.1f ms", self._last_stamp, seconds * 1e3)
+        self.state.commit_scan([], self._meta())  # the counters that go with this checkpoint
+        if not (self._can_checkpoint and hasattr(self.pipeline, "state")):
+            return
+        in_background = not force and hasattr(self.pipeline, "take_job_reports")
+        try:
+            report = run_on(self.pipeline, checkpoint_to, str(self.state.folder), self._last_stamp, {"id_offset": self.id_offset},
+                            not in_background)
+        except PipelineDied:
+            raise
+        except Exception as exc:  # e.g. a back end without state(): keep the trees, say so once
+            self._can_checkpoint = False
+            log.warning("the pipeline cannot checkpoint (%s): a restart will map afresh (published trees are kept)", exc)
+            return
+        if isinstance(report, dict):
+            self._checkpoint_done(report)
         else:
-            self.state.commit_scan([], self._meta())
+            self._checkpoint_pending = bool(report)
+
+    def _checkpoint_done(self, report: dict) -> None:
+        """A checkpoint written (a ``BackgroundJobs`` report): its duration in ``status``, or its error logged and counted."""
+        self._checkpoint_pending = False
+        if report["error"] is not None:
+            self.checkpoint_errors += 1
+            log.warning("a checkpoint failed: %s (the last checkpoint stays whole)", report["error"])
+            return
+        if self.state is not None:
+            self.state.last_checkpoint_s = report["seconds"]
+            self.state.last_checkpoint_stamp = report["value"]["stamp"]
+        log.info("checkpoint at %.3f took %.1f ms", report["value"]["stamp"], report["seconds"] * 1e3)
 
     # --- lifecycle --------------------------------------------------------
     def start(self) -> None:
@@ -321,6 +371,8 @@ class ServiceCore:
             state = {
                 "path": str(self.state.path),
                 "last_checkpoint_ms": None if self.state.last_checkpoint_s is None else round(self.state.last_checkpoint_s * 1e3, 3),
+                "last_checkpoint_stamp": self.state.last_checkpoint_stamp,
+                "checkpoint_errors": self.checkpoint_errors,
                 "last_commit_ms": None if self.state.last_commit_s is None else round(self.state.last_commit_s * 1e3, 3),
                 "resumed": self.resumed,
             }
@@ -341,6 +393,7 @@ class ServiceCore:
             "trees": len(self.store.snapshot()),
             "tree_seq": self.store.seq,
             "worker_busy_s": round(self.worker.busy_s, 3),
+            "scan_latency_ms": self.worker.latency.summary(),
             **_pipeline_summary(stats),
             "pipeline": {k: v for k, v in stats.items() if isinstance(v, (int, float, str, bool))},
             "state": state,

@@ -28,10 +28,15 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
+
 from service.config import QueueConfig
 from service.process import PipelineDied
 
 log = logging.getLogger(__name__)
+
+LATENCY_WINDOW = 2000
+"""Scans kept for the per-stage latency figures in ``status`` (``scan_latency_ms``)."""
 
 ROS_TYPES = {"lidar": "sensor_msgs/msg/PointCloud2", "imu": "sensor_msgs/msg/Imu", "odom": "nav_msgs/msg/Odometry"}
 """ROS 2 message type expected on each input."""
@@ -49,6 +54,26 @@ class Envelope:
     """Wall-clock arrival time (s, ``time.monotonic``)."""
     payload: bytes | None = None
     message: Any = None
+
+
+class LatencyLog:
+    """Recent per-scan stage durations (ms) with their median / p99 / max (``status`` ``scan_latency_ms``)."""
+
+    def __init__(self, window: int = LATENCY_WINDOW):
+        self._window = window
+        self._lock = threading.Lock()
+        self._stages: dict[str, deque[float]] = {}
+
+    def add(self, stage: str, seconds: float) -> None:
+        with self._lock:
+            self._stages.setdefault(stage, deque(maxlen=self._window)).append(1e3 * float(seconds))
+
+    def summary(self) -> dict[str, dict]:
+        """``{stage: {n, median, p99, max}}`` in ms over the last ``window`` samples of each stage."""
+        with self._lock:
+            stages = {k: np.fromiter(v, float) for k, v in self._stages.items()}
+        return {k: {"n": int(len(v)), "median": round(float(np.median(v)), 2), "p99": round(float(np.percentile(v, 99)), 2),
+                    "max": round(float(v.max()), 2)} for k, v in stages.items() if len(v)}
 
 
 class IngestQueues:
@@ -113,6 +138,11 @@ class IngestQueues:
             if scan is not None:
                 self._cond.notify_all()  # a blocked replay producer may continue
             return inertial, scan, self._closed and not self._lidar and not self._inertial and scan is None
+
+    def lidar_waiting(self) -> bool:
+        """True if a scan is queued."""
+        with self._cond:
+            return bool(self._lidar)
 
     def wait_inertial(self, timeout: float) -> list[Envelope]:
         """Wait up to ``timeout`` s for IMU/odometry and take what is queued."""
@@ -207,6 +237,12 @@ class Worker:
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.busy_s = 0.0
+        self.latency = LatencyLog()
+        """Per-scan stage durations: ``ring`` (queued), ``decode``, ``inertial_wait``, ``pipeline`` (sent to result
+        back, the wait behind the scan before it included), ``child`` (the pipeline process's own time on it),
+        ``on_scan`` (commit + publish), ``age`` (arrival to published)."""
+        self._pipelined = hasattr(pipeline, "submit_scan")
+        self._in_flight: deque = deque()  # (envelope, scan, stamp, times, result or None) not handed to on_scan yet
 
     def resume_after(self, stamp: float) -> None:
         """After a restore: scans stamped at or before ``stamp`` are already mapped (counted as duplicates)."""
@@ -230,14 +266,20 @@ class Worker:
         return not self._thread.is_alive()
 
     def run(self) -> None:
-        """Loop until the queues are closed and drained."""
+        """Loop until the queues are closed and drained.
+
+        With a pipeline in its own process the worker prepares (decodes, orders, sends) the next scan while
+        the child maps the one before; one scan stays in flight only while another waits in the ring, so a
+        worker that keeps up publishes each result as soon as the child has it.
+        """
         while True:
-            inertial, scan_env, finished = self.queues.take(timeout=0.1)
+            inertial, scan_env, finished = self.queues.take(timeout=0.0 if self._in_flight else 0.1)
             start = time.perf_counter()
             try:
                 self._accept_inertial(inertial)
                 if scan_env is not None:
                     self._process_scan(scan_env)
+                self._collect(keep=1 if self._pipelined and not finished and self.queues.lidar_waiting() else 0)
                 if finished:
                     self._feed_inertial_until(float("inf"))
             except PipelineDied as exc:
@@ -272,7 +314,8 @@ class Worker:
             self.counters[f"handled_{kind}"] -= n
 
     def pipeline_died(self, exc: PipelineDied) -> None:
-        """Count a dead pipeline process and let the service start another."""
+        """Count a dead pipeline process and let the service start another (the scans in flight are lost)."""
+        self._in_flight.clear()
         self.counters["pipeline_errors_process_died"] += 1
         log.error("%s; counted in status errors.pipeline_errors_process_died", exc)
         if self.on_pipeline_died is not None:
@@ -336,7 +379,11 @@ class Worker:
         return all(max(self._pending_last.get(k, -1e300), self._last_fed.get(k, -1e300)) >= t_end for k in kinds)
 
     def _process_scan(self, envelope: Envelope) -> None:
+        t_taken = time.monotonic()
+        self.latency.add("ring", t_taken - envelope.received)
         scan = self._decode(envelope)
+        t_decoded = time.monotonic()
+        self.latency.add("decode", t_decoded - t_taken)
         if scan is None:
             return
         stamp = float(scan.stamp)
@@ -357,14 +404,53 @@ class Worker:
             self._accept_inertial(self.queues.wait_inertial(remaining))
         self._feed_inertial_until(t_end)
         self._last_fed["lidar"] = stamp
+        t_sent = time.monotonic()
+        self.latency.add("inertial_wait", t_sent - t_decoded)
+        result = None  # a pipeline in its own process: its result is taken by _collect
         try:
-            result = self.pipeline.handle_scan(stamp, scan)
+            if self._pipelined:
+                self.pipeline.submit_scan(stamp, scan)
+            else:
+                result = self.pipeline.handle_scan(stamp, scan)
         except PipelineDied:
             raise
         except Exception as exc:
-            self.counters["pipeline_errors_lidar"] += 1
-            log.warning("pipeline failed on the scan at %.3f: %s", stamp, exc)
+            self._scan_failed(stamp, exc)
             return
+        self._in_flight.append((envelope, scan, stamp, (t_taken, t_decoded, t_sent), result))
+
+    def _scan_failed(self, stamp: float, exc: Exception) -> None:
+        self.counters["pipeline_errors_lidar"] += 1
+        log.warning("pipeline failed on the scan at %.3f: %s", stamp, exc)
+
+    def _collect(self, keep: int = 0) -> None:
+        """Hand the scans in flight to ``on_scan``, oldest first (waiting for their results), until ``keep`` are left."""
+        while len(self._in_flight) > keep:
+            envelope, scan, stamp, times, result = self._in_flight.popleft()
+            if result is None:
+                try:
+                    result = self.pipeline.collect_scan()
+                except PipelineDied:
+                    raise
+                except Exception as exc:
+                    self._scan_failed(stamp, exc)
+                    continue
+            self._scan_done(envelope, scan, stamp, result, times)
+
+    def drain(self) -> None:
+        """Take every result in flight (on the worker thread, before a call that must follow them: a checkpoint)."""
+        self._collect(keep=0)
+
+    def _scan_done(self, envelope: Envelope, scan, stamp: float, result, times: tuple[float, float, float]) -> None:
+        t_taken, t_decoded, t_sent = times
+        t_result = time.monotonic()
+        self.latency.add("pipeline", t_result - t_sent)
+        child_s = getattr(self.pipeline, "last_scan_seconds", None)
+        if child_s is not None:
+            self.latency.add("child", child_s)
         # counted after the service has taken the result, so a status that shows the scan handled also shows its pose and stats
         self._call(self.on_scan, scan, result)
         self.counters["handled_lidar"] += 1
+        t_done = time.monotonic()
+        self.latency.add("on_scan", t_done - t_result)
+        self.latency.add("age", t_done - envelope.received)

@@ -11,8 +11,9 @@ one request over a socket pair, and waiting for the reply releases the GIL.
 
 Heavy results stay in the child where they can: ``run(fn, ...)`` calls a
 module-level ``fn(pipeline, ...)`` there (the icp live-tree DBH runs on the
-child's map, only the trees come back), and ``state_since`` returns only the
-per-scan map clouds the state file does not hold yet (``CloudTail``).
+child's map, only the trees come back), and ``checkpoint_to`` makes the child
+write its own checkpoints into the state file, on a thread of its own
+(``BackgroundJobs``): the map clouds never cross the socket.
 
 The child exits when its socket closes (the parent died or closed it), or
 within a second of its parent's death while busy (it polls ``os.getppid()``).
@@ -22,6 +23,7 @@ starts a fresh one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -30,7 +32,7 @@ import socket
 import subprocess
 import sys
 import threading
-from collections import Counter
+from collections import Counter, deque
 from multiprocessing.connection import Connection
 
 from treeslam.errors import ServiceError
@@ -40,6 +42,9 @@ log = logging.getLogger(__name__)
 _OK, _ERR, _PROGRESS = "ok", "err", "progress"
 DEFER_MAX = 512
 """Deferred IMU/odometry calls sent on their own once this many wait (no scan came for a while)."""
+SOCKET_BUFFER_BYTES = 4 << 20
+"""Send buffer of the service's end of the socket: a scan (about 1.4 MB pickled) is queued at once while the
+child still maps the one before it (``submit_scan``), instead of waiting for the child to read it."""
 
 
 class PipelineDied(ServiceError):
@@ -148,12 +153,19 @@ class PipelineProcess:
         self._stats: dict | None = None  # the child's stats() as of its last reply, while nothing changed since
         self._errors_lock = threading.Lock()
         self._deferred_errors: Counter = Counter()
+        self._job_reports: list[dict] = []
+        self._in_flight = 0  # scans sent (submit_scan) whose replies were not read yet
+        self._ready: deque = deque()  # scan replies read (by a call that had to wait behind them), not collected yet
+        self._scan_stats: dict = {}
+        self.last_scan_seconds: float | None = None
+        """How long the child took on the scan ``collect_scan`` returned last (s)."""
         self._conn = None
         self._start()
 
     # --- lifecycle --------------------------------------------------------
     def _start(self) -> None:
         ours, theirs = socket.socketpair()  # both non-inheritable: only ``theirs`` is passed, by number
+        ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)  # capped by net.core.wmem_max
         try:
             process = subprocess.Popen(
                 [sys.executable, "-c", _CHILD_CODE, json.dumps(sys.path), str(theirs.fileno()), str(os.getpid())],
@@ -186,6 +198,8 @@ class PipelineProcess:
             self._shutdown(timeout)
 
     def _shutdown(self, timeout: float) -> None:
+        self._in_flight = 0
+        self._ready.clear()
         if self._conn is not None:
             self._conn.close()
             self._conn = None
@@ -204,23 +218,44 @@ class PipelineProcess:
         self.close()
 
     # --- requests ---------------------------------------------------------
+    def _send(self, method: str | None, args, kwargs, progress: bool) -> None:
+        """Send the deferred inertial calls and one request (under ``_lock``)."""
+        if self._conn is None:
+            self._deferred.clear()
+            raise PipelineDied("the pipeline process is closed")
+        batch, self._deferred = self._deferred, []
+        self._stats = None  # any request may change what stats() says
+        try:
+            self._conn.send((batch, method, args, kwargs, progress))
+        except (EOFError, OSError) as exc:
+            self._died(method or "handle_imu/odom", exc)
+
+    def _recv(self, method: str | None, on_progress=None):
+        """The next reply (under ``_lock``), progress reports on the way."""
+        try:
+            while True:
+                tag, value, errors = self._conn.recv()
+                if tag != _PROGRESS:
+                    return tag, value, errors
+                on_progress(*value)
+        except (EOFError, OSError) as exc:
+            self._died(method or "handle_imu/odom", exc)
+
     def _call(self, method: str | None, *args, on_progress=None, **kwargs):
-        """Send the deferred inertial calls and one request; wait for its reply (progress reports on the way)."""
+        """Send the deferred inertial calls and one request; wait for its reply (progress reports on the way).
+
+        The replies of scans still in flight (``submit_scan``) come first: they are kept, in order, for
+        ``collect_scan``."""
         with self._lock:
-            if self._conn is None:
-                self._deferred.clear()
-                raise PipelineDied("the pipeline process is closed")
-            batch, self._deferred = self._deferred, []
-            self._stats = None  # any request may change what stats() says
-            try:
-                self._conn.send((batch, method, args, kwargs, on_progress is not None))
-                while True:
-                    tag, value, errors = self._conn.recv()
-                    if tag != _PROGRESS:
-                        break
-                    on_progress(*value)
-            except (EOFError, OSError) as exc:
-                self._died(method or "handle_imu/odom", exc)
+            while self._in_flight:
+                self._ready.append(self._recv("handle_scan"))
+                self._in_flight -= 1
+            self._send(method, args, kwargs, on_progress is not None)
+            tag, value, errors = self._recv(method, on_progress)
+        return self._reply(tag, value, errors)
+
+    def _reply(self, tag, value, errors):
+        """Count the deferred samples the child rejected; the value, or raise the child's exception."""
         if errors:
             with self._errors_lock:
                 for kind, t, message in errors:
@@ -247,6 +282,8 @@ class PipelineProcess:
 
     def _died(self, method: str, exc: BaseException) -> None:
         process = self._process
+        self._in_flight = 0  # the scans it was mapping are lost with it
+        self._ready.clear()
         try:
             process.wait(2.0)
         except subprocess.TimeoutExpired:  # alive but its socket broke: it cannot be used any more
@@ -277,11 +314,51 @@ class PipelineProcess:
 
     def handle_scan(self, t, msg):
         """One round trip: the scan goes over, its ``ScanResult`` and the pipeline's ``stats()`` after it come back."""
-        result, stats = self._call("run", scan_and_stats, t, msg)
+        self.submit_scan(t, msg)
+        return self.collect_scan()
+
+    def submit_scan(self, t, msg) -> None:
+        """Send a scan without waiting: the caller prepares the next one while the child maps this one, and
+        takes the results in order with ``collect_scan``. Any other call first reads the replies in flight."""
         with self._lock:
-            if not self._deferred:
+            self._send("run", (scan_and_stats, t, msg), {}, False)
+            self._in_flight += 1
+
+    @property
+    def scans_pending(self) -> int:
+        """Scans submitted whose results ``collect_scan`` has not returned yet."""
+        return self._in_flight + len(self._ready)
+
+    def collect_scan(self):
+        """The ``ScanResult`` of the oldest scan submitted and not collected (waits for it); the pipeline's
+        ``stats()`` after that scan is then ``scan_stats()``. A scan the pipeline failed on raises its error."""
+        with self._lock:
+            if self._ready:
+                tag, value, errors = self._ready.popleft()
+            elif self._in_flight:
+                tag, value, errors = self._recv("handle_scan")
+                self._in_flight -= 1
+            else:
+                raise ServiceError("collect_scan: no scan was submitted")
+        value = self._reply(tag, value, errors)
+        result, stats, reports, self.last_scan_seconds = value
+        with self._lock:
+            self._scan_stats = stats
+            if not self._deferred and not self.scans_pending:
                 self._stats = stats
+            self._job_reports.extend(reports)
         return result
+
+    def scan_stats(self) -> dict:
+        """The pipeline's ``stats()`` as it was right after the scan ``collect_scan`` returned last (no round trip)."""
+        with self._lock:
+            return dict(self._scan_stats)
+
+    def take_job_reports(self) -> list[dict]:
+        """The child's background jobs (``checkpoint_to``, ``live_trees_start``) reported done with the scans since the last call."""
+        with self._lock:
+            out, self._job_reports = self._job_reports, []
+        return out
 
     def trees(self):
         return self._call("trees")
@@ -293,7 +370,7 @@ class PipelineProcess:
         return dict(cached) if cached is not None else self._call("stats")
 
     def state(self):
-        """The whole ``PipelineState`` (every cloud crosses the socket: the service uses ``state_since``)."""
+        """The whole ``PipelineState`` (every cloud crosses the socket: the service uses ``checkpoint_to``)."""
         return self._call("state")
 
     def restore(self, state) -> None:
@@ -303,44 +380,166 @@ class PipelineProcess:
         return self._call("map_points", *args, **kwargs)
 
     def finish(self, on_progress=None, **kwargs):
-        return self._call("finish", on_progress=on_progress, **kwargs)
+        """``Pipeline.finish`` in the child; the map points (about 12 bytes a point: 95 MB for a 60 s mature
+        drive) come back through a temporary ``.npy`` file, memory-mapped here, instead of the socket."""
+        import shutil
+        import tempfile
+
+        import numpy as np
+
+        folder = tempfile.mkdtemp(prefix="treeslam-map-")
+        try:
+            path = os.path.join(folder, "map_points.npy")
+            result = self._call("run", finish_to_file, path, on_progress=on_progress, **kwargs)
+            return dataclasses.replace(result, map_points=np.load(path, mmap_mode="r"))  # stays mapped once unlinked
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def finish_to_file(pipeline, path: str, **kwargs):
+    """``pipeline.finish(**kwargs)`` with its map points saved to ``path`` (``.npy``) and left out of the result."""
+    import numpy as np
+
+    result = pipeline.finish(**kwargs)
+    np.save(path, np.ascontiguousarray(result.map_points, np.float32))
+    return dataclasses.replace(result, map_points=np.zeros((0, 3), np.float32))
 
 
 def scan_and_stats(pipeline, t, msg):
-    """``pipeline.handle_scan(t, msg)`` and ``pipeline.stats()`` after it (what the service needs per scan)."""
-    return pipeline.handle_scan(t, msg), pipeline.stats()
+    """``pipeline.handle_scan(t, msg)``, ``pipeline.stats()`` after it, the background jobs finished since the
+    last scan, and the seconds this took (what the service needs per scan)."""
+    import time
+
+    start = time.perf_counter()
+    result = pipeline.handle_scan(t, msg)
+    return result, pipeline.stats(), _JOBS.reports(), time.perf_counter() - start
 
 
-def state_since(pipeline, stored_stamps: list[float]):
-    """``pipeline.state()`` with its per-scan clouds as a ``CloudTail`` that leaves out those already stored.
-
-    ``stored_stamps`` are the stamps of the clouds the state file holds; when they are a prefix of the
-    pipeline's, only the rest is carried (what crosses the socket and is written follows what is new).
+class BackgroundJobs:
+    """Work of the pipeline's process that runs on threads of its own while the scans go on being mapped
+    (a checkpoint write, icp mode's live-tree DBH), one of each kind at a time; the reports
+    (``{kind, value, seconds, error}``) go back to the service with the next scans (``scan_and_stats``).
     """
-    import dataclasses
 
-    from service.state import CloudTail
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._threads: dict[str, threading.Thread] = {}
+        self._reports: list[dict] = []
 
+    def busy(self, kind: str) -> bool:
+        thread = self._threads.get(kind)
+        return thread is not None and thread.is_alive()
+
+    def join(self, kind: str) -> None:
+        """Wait for the job of that kind in progress, if any."""
+        thread = self._threads.get(kind)
+        if thread is not None:
+            thread.join()
+
+    @staticmethod
+    def run_now(kind: str, fn, *args) -> dict:
+        """``fn(*args)`` in this thread; its report (an exception is reported, not raised)."""
+        import time
+
+        start = time.perf_counter()
+        try:
+            value, error = fn(*args), None
+        except Exception as exc:
+            value, error = None, f"{type(exc).__name__}: {exc}"[:300]
+        return {"kind": kind, "value": value, "seconds": time.perf_counter() - start, "error": error}
+
+    def start(self, kind: str, fn, *args) -> bool:
+        """Run ``fn(*args)`` on a thread; False (and nothing started) while one of that kind still runs."""
+        if self.busy(kind):
+            return False
+
+        def run() -> None:
+            report = self.run_now(kind, fn, *args)
+            with self._lock:
+                self._reports.append(report)
+
+        self._threads[kind] = threading.Thread(target=run, name=f"treeslam-{kind}", daemon=True)
+        self._threads[kind].start()
+        return True
+
+    def reports(self) -> list[dict]:
+        """The jobs finished since the last call."""
+        with self._lock:
+            out, self._reports = self._reports, []
+        return out
+
+
+_JOBS = BackgroundJobs()
+"""The background jobs of this process (the pipeline's child, or the service for an in-process pipeline)."""
+_STATE_FILES: dict = {}
+"""folder -> ``ServiceState``: this process's own connection to a state file, for its checkpoints."""
+
+
+def _write_checkpoint(folder: str, pickled, stamp: float, meta: dict) -> dict:
+    from service.state import ServiceState
+
+    if folder not in _STATE_FILES:
+        _STATE_FILES[folder] = ServiceState(folder)
+    return {"stamp": stamp, "written_s": _STATE_FILES[folder].checkpoint(pickled, stamp, meta)}
+
+
+def checkpoint_to(pipeline, folder: str, stamp: float, meta: dict, wait: bool = False):
+    """Checkpoint ``pipeline`` into the state file in ``folder``, written by this process.
+
+    ``Pipeline.state()`` is taken and pickled now, between two scans (about 15 ms for a 6 s young-site
+    drive, its map clouds left out: they are never changed once made); the SQLite writes, most of the
+    cost, run on a background job while the next scans are mapped, so the clouds never cross the socket.
+    Returns True once started (the report comes back with a later scan), False while the last one is
+    still being written; ``wait``: written here, after any write in progress, and its report returned.
+    """
+    import pickle
+
+    if wait:
+        _JOBS.join("checkpoint")
+    elif _JOBS.busy("checkpoint"):
+        return False
     state = pipeline.state()
     clouds = getattr(state, "clouds", None)
-    if not isinstance(clouds, list):
-        return state
-    stamps = [float(s) for s, _ in clouds]
-    start = len(stored_stamps) if stamps[: len(stored_stamps)] == list(stored_stamps) else 0
-    return dataclasses.replace(state, clouds=CloudTail(stamps, start, clouds[start:]))
+    if isinstance(clouds, list):
+        state = dataclasses.replace(state, clouds=[])
+    else:
+        clouds = None
+    pickled = (pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL), clouds)
+    if wait:
+        return _JOBS.run_now("checkpoint", _write_checkpoint, folder, pickled, stamp, meta)
+    return _JOBS.start("checkpoint", _write_checkpoint, folder, pickled, stamp, meta)
 
 
-def live_trees(pipeline, config, landmarks):
-    """icp mode: the DBH library's trees on the pipeline's map so far, and the map's size (points)."""
+def job_reports(pipeline, wait_for: str | None = None) -> list[dict]:
+    """The background jobs finished and not reported yet (after the job ``wait_for``, if one runs, is done):
+    what a caller that sends no more scans asks for."""
+    if wait_for is not None:
+        _JOBS.join(wait_for)
+    return _JOBS.reports()
+
+
+def _trees_on_points(points, config, landmarks):
     from slam.trees import trees_on_map
 
-    points = pipeline.map_points()
     if not len(points):
         return [], 0
     found = trees_on_map(points, config, landmarks=landmarks)
     if isinstance(found, tuple):  # (TreeRecords, the DBH library's estimates)
         found = found[0]
     return list(found), len(points)
+
+
+def live_trees(pipeline, config, landmarks):
+    """icp mode: the DBH library's trees on the pipeline's map so far, and the map's size (points)."""
+    return _trees_on_points(pipeline.map_points(), config, landmarks)
+
+
+def live_trees_start(pipeline, config, landmarks) -> bool:
+    """``live_trees`` as a background job on a copy of the map taken now (its report, kind ``live_trees``,
+    comes back with a later scan); False while the last one still runs."""
+    if _JOBS.busy("live_trees"):
+        return False
+    return _JOBS.start("live_trees", _trees_on_points, pipeline.map_points(), config, landmarks)
 
 
 def run_on(pipeline, fn, *args):

@@ -8,8 +8,11 @@ Two kinds of write:
     pickled) every ``checkpoint_interval_s``; a crash costs at most the scans
     since the last checkpoint, which a restart re-maps from then on. Its
     per-scan clouds (``PipelineState.clouds``, graph mode, append-only) go to
-    their own table, each written once, so a checkpoint's cost follows what is
-    new since the last one rather than the length of the drive.
+    their own table, each written once (in transactions of ``CLOUD_CHUNK_BYTES``),
+    so a checkpoint's cost follows what is new since the last one rather than
+    the length of the drive. The pipeline's own process writes the checkpoints
+    (``service.process.checkpoint_to``) through its own connection; the
+    service writes the tree commits.
 
 SQLite with ``synchronous=FULL`` makes each commit atomic and durable: a
 process killed mid-transaction leaves the previous commit intact.
@@ -32,6 +35,9 @@ from treeslam.errors import ServiceError
 
 STATE_FILE = "state.sqlite"
 SCHEMA_VERSION = 1
+CLOUD_CHUNK_BYTES = 4 << 20
+"""A checkpoint writes its new map clouds in transactions of about this many bytes, so a tree commit
+(``commit_scan``, on the scan path) never waits for a whole checkpoint's write, only for one chunk."""
 
 
 @dataclass
@@ -44,18 +50,6 @@ class StoredState:
     """The last ``Pipeline.state()`` checkpoint, or None."""
     meta: dict = field(default_factory=dict)
     """``seq``, ``id_offset``, ``last_stamp``, ``checkpoint_stamp``, ``scans``..."""
-
-
-@dataclass
-class CloudTail:
-    """A pipeline's per-scan clouds of which only those from index ``start`` on are carried
-    (``service.process.state_since``: the earlier ones are already in the state file)."""
-
-    stamps: list[float]
-    """The stamps of all the pipeline's clouds (s)."""
-    start: int
-    clouds: list
-    """``(stamp, (N,3) array)`` pairs from ``start`` on."""
 
 
 class ServiceState:
@@ -77,11 +71,17 @@ class ServiceState:
                 CREATE TABLE IF NOT EXISTS clouds (idx INTEGER PRIMARY KEY, stamp REAL NOT NULL, dtype TEXT NOT NULL, data BLOB NOT NULL);
                 """
             )
-            self._cloud_stamps = [row[0] for row in self._db.execute("SELECT stamp FROM clouds ORDER BY idx")]
+            row = self._db.execute("SELECT value FROM meta WHERE key = 'checkpoint_clouds'").fetchone()
+            n_clouds = json.loads(row[0]) if row is not None else None
+            # only the clouds of the last checkpoint: rows past it are left over from a checkpoint cut short
+            self._cloud_stamps = [] if not n_clouds else [
+                r[0] for r in self._db.execute("SELECT stamp FROM clouds WHERE idx < ? ORDER BY idx", (n_clouds,))]
         except (OSError, sqlite3.Error) as exc:
             raise ServiceError(f"cannot open the state file in {folder}: {exc}") from None
         self._lock = threading.Lock()
         self.last_checkpoint_s: float | None = None
+        self.last_checkpoint_stamp: float | None = None
+        """Duration (s) and scan stamp of the last checkpoint written (by this process or the pipeline's)."""
         self.last_commit_s: float | None = None
 
     def _transaction(self, statements: list[tuple[str, tuple | list]]) -> float:
@@ -112,45 +112,66 @@ class ServiceState:
 
     @property
     def cloud_stamps(self) -> list[float]:
-        """Stamps of the per-scan clouds stored so far (s)."""
+        """Stamps of the per-scan clouds of the last checkpoint this connection wrote or found (s)."""
         return list(self._cloud_stamps)
 
-    def _cloud_statements(self, clouds: list | CloudTail) -> tuple[list[tuple[str, tuple | list]], int, list[float]]:
-        """SQL that brings the clouds table to ``clouds`` ((stamp, (N,3) array) pairs, or a ``CloudTail``): only the
-        new ones when the stored ones are its prefix (the pipeline appends), else all of them; the bytes that writes,
-        and the stamps of every cloud the table then holds."""
-        tail = clouds if isinstance(clouds, CloudTail) else CloudTail([float(stamp) for stamp, _ in clouds], 0, clouds)
-        stamps = [float(s) for s in tail.stamps]
+    def _cloud_rows(self, clouds: list) -> tuple[list[tuple], list[float], bool]:
+        """The rows that bring the clouds table to ``clouds`` ((stamp, (N,3) array) pairs): only the new ones when
+        the stored ones are its prefix (the pipeline appends), else all of them (``reset``: the table must be
+        cleared first); and the stamps of every cloud the table then holds."""
+        stamps = [float(stamp) for stamp, _ in clouds]
         n = len(self._cloud_stamps)
-        statements: list[tuple[str, tuple | list]] = []
-        if n > len(stamps) or stamps[:n] != self._cloud_stamps:  # another pipeline (a fresh map): start over
-            statements.append(("DELETE FROM clouds", ()))
+        reset = n > len(stamps) or stamps[:n] != self._cloud_stamps  # another pipeline (a fresh map): start over
+        if reset:
             n = 0
-        if n < tail.start:
-            raise ServiceError(f"state file {self.path}: the checkpoint leaves out clouds {n}-{tail.start - 1}, which are not stored")
-        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, np.ascontiguousarray(cloud).tobytes())
-                for i, (_, cloud) in enumerate(tail.clouds[n - tail.start:], n)]
-        statements.append(("INSERT INTO clouds (idx, stamp, dtype, data) VALUES (?, ?, ?, ?)", rows))
-        return statements, sum(len(row[3]) for row in rows), stamps
+        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, cloud) for i, (_, cloud) in enumerate(clouds[n:], n)]
+        return rows, stamps, reset
 
-    def checkpoint(self, pipeline_state: object, stamp: float, meta: dict) -> float:
-        """Store the pipeline's resumable state (pickled, its clouds incrementally) and counters in one transaction; returns seconds."""
+    def _write_clouds(self, clouds: list, chunk_bytes: int) -> tuple[int, list[float]]:
+        """Append the new clouds in transactions of about ``chunk_bytes`` each (rows past the stored checkpoint's
+        ``checkpoint_clouds`` are ignored by ``load``, so a write cut short leaves the last checkpoint whole).
+        Returns the bytes written and the stamps of all clouds."""
+        rows, stamps, reset = self._cloud_rows(clouds)
+        if reset:  # the stored checkpoint belongs to another map: drop it with its clouds, in one transaction
+            self._transaction([("DELETE FROM clouds", ()), ("DELETE FROM pipeline", ()),
+                               ("DELETE FROM meta WHERE key IN ('checkpoint_clouds', 'checkpoint_stamp')", ())])
+            self._cloud_stamps = []
+        written, chunk, size = 0, [], 0
+        for i, (idx, stamp, dtype, cloud) in enumerate(rows):
+            data = np.ascontiguousarray(cloud).tobytes()
+            chunk.append((idx, stamp, dtype, data))
+            size += len(data)
+            if size >= chunk_bytes or i == len(rows) - 1:
+                self._transaction([("INSERT OR REPLACE INTO clouds (idx, stamp, dtype, data) VALUES (?, ?, ?, ?)", chunk)])
+                written += size
+                chunk, size = [], 0
+        return written, stamps
+
+    def checkpoint(self, pipeline_state: object, stamp: float, meta: dict, chunk_bytes: int = CLOUD_CHUNK_BYTES) -> float:
+        """Store the pipeline's resumable state (pickled, its clouds incrementally) and ``meta``; returns seconds.
+
+        The new clouds go first, in transactions of about ``chunk_bytes``; then the pickled state and the
+        counters in one last transaction, which is what makes the checkpoint (``checkpoint_clouds`` says how
+        many clouds it holds). ``pipeline_state`` may come pickled already (``(bytes, clouds)``: the pipeline's
+        process pickles it between scans and hands the writing to a thread, ``service.process.checkpoint_to``).
+        """
         start = time.perf_counter()
-        statements: list[tuple[str, tuple | list]] = []
-        clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
-        cloud_bytes = 0
-        stamps = None
-        if isinstance(clouds, (list, CloudTail)):
-            statements, cloud_bytes, stamps = self._cloud_statements(clouds)
-            pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
-        blob = pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL)
+        if isinstance(pipeline_state, tuple) and len(pipeline_state) == 2 and isinstance(pipeline_state[0], bytes):
+            blob, clouds = pipeline_state
+        else:
+            clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
+            if isinstance(clouds, list):
+                pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
+            else:
+                clouds = None
+            blob = pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL)
+        cloud_bytes, stamps = self._write_clouds(clouds, chunk_bytes) if clouds is not None else (0, None)
         meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob) + cloud_bytes,
                 "checkpoint_clouds": None if stamps is None else len(stamps)}
-        statements += [
+        self._transaction([
             ("INSERT OR REPLACE INTO pipeline (slot, stamp, state) VALUES (0, ?, ?)", (stamp, blob)),
             ("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", [(k, json.dumps(v)) for k, v in meta.items()]),
-        ]
-        self._transaction(statements)
+        ])
         if stamps is not None:
             self._cloud_stamps = stamps
         self.last_checkpoint_s = time.perf_counter() - start

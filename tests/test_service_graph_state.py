@@ -60,7 +60,7 @@ def test_graph_mode_resumes_from_a_checkpoint_with_the_same_ids_and_poses(drive,
     stamps_b, poses_b = resumed.backend.trajectory()
     np.testing.assert_array_equal(stamps_a, stamps_b)
     assert np.max(np.abs(poses_a[:, :3, 3] - poses_b[:, :3, 3])) < 1e-3
-    counts = {k: v for k, v in straight.stats().items() if not k.startswith(("time_", "isam2_"))}
+    counts = {k: v for k, v in straight.stats().items() if not k.startswith(("time_", "isam2_")) and "_ms_" not in k}  # wall-clock timings differ
     assert {k: resumed.stats().get(k) for k in counts} == counts
     assert len(resumed._clouds) == len(straight._clouds)
     np.testing.assert_allclose(resumed.map_points(), straight.map_points(), atol=1e-3)

@@ -100,9 +100,9 @@ def test_a_killed_pipeline_process_is_reported_and_loses_no_published_tree(tmp_p
         # ... and on disk, for a restart
         stored = {t["id"]: t for t in ServiceState(tmp_path / "state").load().trees}
         assert all(stored[i]["seq"] >= t["seq"] for i, t in before.items())
-        # mapping went on in the new child: at most the scan in flight and those queued were lost
+        # mapping went on in the new child: at most the scans in flight (2: one mapped, one sent) and those queued were lost
         handled = status["handled"]["lidar"]
-        assert handled >= n_scans - 1 - config.service.queues.lidar_ring - 1 and handled > handled_before
+        assert handled >= n_scans - 2 - config.service.queues.lidar_ring - 1 and handled > handled_before
         assert status["pipeline"]["scans"] > 0
     finally:
         pipeline.close()
@@ -138,7 +138,7 @@ def test_the_pipeline_process_dies_with_a_killed_parent():
 
 
 def test_deferred_imu_errors_are_counted_and_the_child_goes_on():
-    from service.process import PipelineProcess, state_since
+    from service.process import PipelineProcess
     from slam.types import ImuSample
     from treeslam.config import load_config
 
@@ -150,8 +150,6 @@ def test_deferred_imu_errors_are_counted_and_the_child_goes_on():
         stats = pipeline.stats()  # sends both first
         assert pipeline.take_deferred_errors() == {"imu": 1}
         assert stats["imu"] >= 1 and pipeline.take_deferred_errors() == {}  # the good sample reached the pipeline
-        # a checkpoint carries only the clouds that are not stored yet (none here: an empty map)
-        assert pipeline.run(state_since, []).clouds.stamps == []
     assert not pipeline.alive
 
 
@@ -192,3 +190,116 @@ def test_a_scan_brings_the_stats_back_in_its_own_round_trip():
             else:
                 assert pipeline.stats()[kind] == fed[kind]  # a deferred sample drops the cached stats
     assert fed["scan"] >= 5
+
+
+def test_the_child_writes_its_checkpoints_while_it_maps(tmp_path):
+    """``checkpoint_to``: the child snapshots its pipeline, writes it on its own thread while scans go on,
+    reports it with a later scan; the file then holds exactly its clouds (only the new ones are written the
+    second time), and a checkpoint cut short between its cloud chunks leaves the last one whole."""
+    from service.process import PipelineProcess, checkpoint_to
+    from sim.api import simulate_events
+    from treeslam.config import load_config
+
+    config = load_config(overrides={"slam": {"mode": "graph"}})
+    events = list(simulate_events(site="young", duration=3.0, seed=1))
+    scans = [i for i, (kind, _, _) in enumerate(events) if kind == "scan"]
+    folder = str(tmp_path / "state")
+    with PipelineProcess(config) as pipeline:
+        reports = []
+        for i, (kind, t, msg) in enumerate(events):
+            getattr(pipeline, f"handle_{kind}")(t, msg)
+            if i == scans[10]:
+                assert pipeline.run(checkpoint_to, folder, t, {"id_offset": 7}) is True  # started, not written yet
+                first_stamp = t
+            reports += pipeline.take_job_reports()
+        assert [(r["kind"], r["value"]["stamp"], r["error"]) for r in reports] == [("checkpoint", first_stamp, None)]
+        assert reports[0]["seconds"] > 0
+        first = ServiceState(folder).load()
+        assert first.meta["checkpoint_stamp"] == first_stamp and first.meta["id_offset"] == 7
+        n_first = first.meta["checkpoint_clouds"]
+        assert n_first > 0 and len(first.pipeline_state.clouds) == n_first
+        assert first.pipeline_state.counters["scans"] == 11
+        last = pipeline.run(checkpoint_to, folder, events[-1][1], {"id_offset": 7}, True)  # at stop: written before it returns
+        assert last["error"] is None
+        clouds = pipeline.state().clouds
+    second = ServiceState(folder)
+    stored = second.load()
+    assert stored.meta["checkpoint_clouds"] == len(clouds) > n_first
+    assert [s for s, _ in stored.pipeline_state.clouds] == [s for s, _ in clouds]
+    blob_bytes = second._db.execute("SELECT length(state) FROM pipeline").fetchone()[0]
+    assert stored.meta["checkpoint_bytes"] == blob_bytes + sum(c.nbytes for _, c in clouds[n_first:])  # only the new clouds
+    # a checkpoint cut short after its cloud chunks (a kill -9): the stored one still loads as it was
+    second._write_clouds(clouds + [(1e9, clouds[0][1])], chunk_bytes=1)
+    second.close()
+    again = ServiceState(folder).load()
+    assert again.meta["checkpoint_clouds"] == len(clouds) and len(again.pipeline_state.clouds) == len(clouds)
+
+
+def test_pipelined_scans_come_back_in_order_with_the_results_of_one_call_at_a_time():
+    """``submit_scan``/``collect_scan`` with the next scan sent before the last result is taken, and other
+    requests in between: the same results, in the same order, as an in-process pipeline fed one call at a time."""
+    import numpy as np
+    import pytest
+
+    from service.process import PipelineProcess
+    from sim.api import simulate_events
+    from slam.pipeline import Pipeline
+    from treeslam.config import load_config
+    from treeslam.errors import ServiceError
+
+    config = load_config(overrides={"slam": {"mode": "graph"}})
+    events = list(simulate_events(site="young", duration=2.0, seed=1))
+    reference = Pipeline(config)
+    expected = [r for r in (reference.handle(kind, t, msg) for kind, t, msg in events) if r is not None]
+    got, submitted, asked = [], 0, []
+    with PipelineProcess(config) as pipeline:
+        with pytest.raises(ServiceError):
+            pipeline.collect_scan()  # nothing submitted
+        for kind, t, msg in events:
+            if kind != "scan":
+                getattr(pipeline, f"handle_{kind}")(t, msg)
+                continue
+            pipeline.submit_scan(t, msg)
+            submitted += 1
+            if pipeline.scans_pending == 2:  # the next scan is in flight before the last result is taken
+                got.append(pipeline.collect_scan())
+            if submitted in (4, 9):  # a request behind a scan in flight: its reply is kept for collect_scan
+                asked.append((submitted, pipeline.stats()["scans"]))
+        while pipeline.scans_pending:
+            got.append(pipeline.collect_scan())
+    assert len(expected) == submitted >= 15
+    assert asked == [(4, 4), (9, 9)]
+    assert [r.stamp for r in got] == [r.stamp for r in expected]
+    assert [r.status for r in got] == [r.status for r in expected]
+    assert [sorted(t.tree_id for t in r.trees_changed) for r in got] == [sorted(t.tree_id for t in r.trees_changed) for r in expected]
+    np.testing.assert_allclose([r.T_world_base for r in got], [r.T_world_base for r in expected], atol=1e-9)
+
+
+def test_live_trees_run_in_the_background_on_the_map_as_it_was_when_asked():
+    """icp mode: ``live_trees_start`` returns at once; the trees come back with a later scan, the same as
+    ``live_trees`` finds on that map (the scans mapped meanwhile do not change them)."""
+    import numpy as np
+
+    from service.process import PipelineProcess, job_reports, live_trees, live_trees_start
+    from sim.api import simulate_events
+    from treeslam.config import load_config
+
+    config = load_config(overrides={"slam": {"mode": "icp"}})
+    events = list(simulate_events(site="young", duration=4.0, seed=1))
+    half = len(events) // 2
+    with PipelineProcess(config) as pipeline:
+        for kind, t, msg in events[:half]:
+            getattr(pipeline, f"handle_{kind}")(t, msg)
+        expected, n_points = pipeline.run(live_trees, config, [])
+        assert pipeline.run(live_trees_start, config, []) is True
+        reports = []
+        for kind, t, msg in events[half:]:
+            getattr(pipeline, f"handle_{kind}")(t, msg)
+            reports += pipeline.take_job_reports()
+        assert pipeline.stats()["scans"] >= 35  # mapping went on meanwhile
+        reports += pipeline.run(job_reports, "live_trees")  # the job may still run after the last scan
+    assert len(expected) >= 3 and n_points > 0
+    assert [(r["kind"], r["error"]) for r in reports] == [("live_trees", None)]
+    found, points = reports[0]["value"]
+    assert points == n_points
+    np.testing.assert_array_equal([(t.tree_id, t.x, t.y, t.dbh_m) for t in found], [(t.tree_id, t.x, t.y, t.dbh_m) for t in expected])  # NaN == NaN
