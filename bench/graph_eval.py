@@ -13,13 +13,18 @@ odometry, are recorded and replayed through ``GraphBackend`` in each variant:
 
 Each variant's map is rebuilt from its poses (the pipeline's own clouds) and
 DBH is run on it (``slam.trees.trees_on_map``). Figures: APE RMSE (evo, SE(3)
-alignment), DBH RMSE / bias / fail rate (``dbh.evaluate``), and stem doubling:
-for every tree seen at the start and at the end of the loop, the distance
-between the axes fitted on the first-pass map and on the last-pass map.
+alignment), DBH RMSE / bias / fail rate (``dbh.evaluate``), and stem doubling
+(``doubling_*``): for every true tree with a box on the whole map, the distance
+between its breast-height axes fitted (``dbh.estimate.estimate_trees``, the map
+DBH's settings, boxes and ground) on the first-pass cloud and on the last-pass
+cloud (the first and last 15 % of the scans, each scan's whole detection cloud
+thinned to the map voxel). ``doubling_detector_*`` is the earlier measure: the
+detector's rough centres (``dbh.segment.detect_trunks``) on the first-pass and
+last-pass maps of the voxels new to the map.
 
-The trunk detector needs the front end's dense clouds, which ``Frame`` does not
-carry yet; this script attaches the pipeline's own map cloud of each scan to
-its frame (``detection_cloud_base``), as the front end is asked to.
+The recording keeps each frame's ``detection_cloud_base`` (the scan's 2 cm
+voxels within 16 m), as the pipeline hands it to the back end. Recordings made
+before 15 Dec 01:27 UTC hold only the voxels new to the map there (and the caches of 14 Dec an older map).
 
     nice -n 10 .venv/bin/python bench/graph_eval.py --sites mature --speed 1.0
 """
@@ -34,6 +39,12 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+
+DETECTION_RANGE_M = 16.0
+"""The recorded per-scan detection clouds are cut at this horizontal range, metres (the landmarks use 15 m)."""
+PASS_FRACTION = 0.15
+"""Share of the scans at each end of the run that make its first and its last pass (stem doubling)."""
 
 
 @dataclass
@@ -59,10 +70,10 @@ class RecordingBackend:
     def add_frame(self, frame):
         from slam.frame import FrameResult
 
-        clouds = self.pipeline._clouds
-        dense = clouds[-1][1] if clouds and clouds[-1][0] == frame.stamp else None
+        # the pipeline's own detection cloud (every 2 cm voxel of the scan, not only the voxels new to the map)
+        dense = frame.detection_cloud_base
         if dense is not None:
-            dense = dense[np.linalg.norm(dense[:, :2], axis=1) <= 16.0]
+            dense = dense[np.linalg.norm(dense[:, :2], axis=1) <= DETECTION_RANGE_M]
         record = replace(frame, detection_cloud_base=dense)
         self.events.append(("frame", record))
         return FrameResult(T_world_base=frame.T_world_base, is_keyframe=False)
@@ -165,7 +176,8 @@ def replay(events, graph_config, extrinsics, detector):
 
 
 def axes_of_pass(pipeline, poses_by_stamp, stamps, config):
-    """Trunk axes (K,2) at breast height detected on the map of the given scans only."""
+    """Detector axes (K,2) at breast height on the map of the given scans only (``dbh.segment.detect_trunks``:
+    the rough centres, the old doubling measure)."""
     from dbh.segment import detect_trunks
 
     subset = {s: poses_by_stamp[s] for s in stamps if s in poses_by_stamp}
@@ -176,11 +188,10 @@ def axes_of_pass(pipeline, poses_by_stamp, stamps, config):
     return np.array([d.center[:2] for d in found]) if found else np.zeros((0, 2))
 
 
-def stem_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=0.15):
-    """Per tree seen on both passes: distance (m) between its first-pass and last-pass axes."""
+def detector_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=PASS_FRACTION):
+    """Per tree seen on both passes: distance (m) between its first-pass and last-pass detector axes (old measure)."""
     by_stamp = dict(zip(stamps.tolist(), poses))
-    n = len(stamps)
-    k = max(int(pass_fraction * n), 1)
+    k = max(int(pass_fraction * len(stamps)), 1)
     first = axes_of_pass(pipeline, by_stamp, stamps[:k].tolist(), config)
     last = axes_of_pass(pipeline, by_stamp, stamps[-k:].tolist(), config)
     if len(first) == 0 or len(last) == 0:
@@ -194,10 +205,82 @@ def stem_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=0.15)
     return np.asarray(out)
 
 
-def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config):
+def placed_clouds(clouds, poses_by_stamp, T_base_lidar):
+    """Clouds ``[(stamp, points_base (M,3))]`` moved by their poses: points (N,3) float32 and each point's lidar
+    position (N,3) float32 (the scan pose's; within 10 cm of the point's own at 1 m/s), metres."""
+    from treeslam.geometry import transform_points
+
+    points, views = [], []
+    for stamp, cloud in clouds:
+        T = poses_by_stamp.get(stamp)
+        if T is None or cloud is None or not len(cloud):
+            continue
+        points.append(transform_points(T, np.asarray(cloud, np.float64)).astype(np.float32))
+        views.append(np.broadcast_to((T @ T_base_lidar[:, 3])[:3].astype(np.float32), (len(cloud), 3)))
+    if not points:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    return np.concatenate(points), np.concatenate(views)
+
+
+def thinned(points, views, voxel):
+    """The first point of every ``voxel`` (m) and its viewpoint, as the map keeps them."""
+    from slam.localmap import voxel_keys
+
+    if not len(points):
+        return points, views
+    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
+    first.sort()
+    return points[first], views[first]
+
+
+def fitted_doubling(pass_clouds, ground, boxes, truth_xy, config, use_viewpoints=False):
+    """Stem doubling as the issue defines it: per true tree with a map box and an ``ok`` fit on both passes, the
+    distance (m) between the breast-height axes fitted on the first-pass and on the last-pass cloud.
+
+    ``pass_clouds`` two (points, viewpoints) pairs, each already placed in the map frame; the fits are the map DBH's
+    (``dbh.estimate.estimate_trees`` with ``config.dbh``, the map's ``ground`` and ``boxes``). Returns the distances
+    and the truth index of each.
+    """
+    from dbh.estimate import estimate_trees
+    from dbh.evaluate import match_trees
+
+    if not boxes:
+        return np.zeros(0), np.zeros(0, np.int64)
+    fits = []
+    for points, views in pass_clouds:
+        if len(points) < 1000:
+            return np.zeros(0), np.zeros(0, np.int64)
+        found = estimate_trees(points, boxes, ground, config.dbh, viewpoints=views if use_viewpoints else None)
+        fits.append({e.tree_id: (e.x, e.y) for e in found if e.status == "ok"})
+    t_idx, b_idx = match_trees(np.array([b.center_xy for b in boxes]), np.asarray(truth_xy, float).reshape(-1, 2))
+    out, which = [], []
+    for t, b in zip(t_idx, b_idx):
+        tree_id = boxes[b].tree_id
+        if tree_id in fits[0] and tree_id in fits[1]:
+            out.append(np.hypot(*np.subtract(fits[0][tree_id], fits[1][tree_id])))
+            which.append(t)
+    return np.asarray(out), np.asarray(which, np.int64)
+
+
+def pass_clouds_of(detection_clouds, stamps, poses, voxel, T_base_lidar, pass_fraction=PASS_FRACTION, shift_last=None):
+    """The first-pass and last-pass clouds (first and last ``pass_fraction`` of the scans) from the scans' own
+    detection clouds, placed with ``poses`` and thinned to the map voxel; ``shift_last (3,)`` m moves the last pass
+    (the check that the measure sees a known doubling)."""
+    by_stamp = dict(zip(stamps.tolist(), poses))
+    k = max(int(pass_fraction * len(stamps)), 1)
+    out = []
+    for chosen in (stamps[:k], stamps[-k:]):
+        points, views = placed_clouds([(s, detection_clouds.get(s)) for s in chosen.tolist()], by_stamp, T_base_lidar)
+        out.append(thinned(points, views, voxel))
+    if shift_last is not None:
+        out[1] = (out[1][0] + np.asarray(shift_last, np.float32), out[1][1] + np.asarray(shift_last, np.float32))
+    return out
+
+
+def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False):
     from dbh.evaluate import evaluate_dbh
     from slam.evaluation import trajectory_errors
-    from slam.trees import trees_on_map
+    from slam.trees import map_trees, trees_on_map
 
     truth_poses = sim.base_poses(stamps)
     ape = trajectory_errors(stamps, poses, stamps, truth_poses)
@@ -205,17 +288,36 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config):
     aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
     truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
     truth_dbh = np.array([t.dbh_m for t in sim.forest.trees])
-    points = pipeline.map_points(dict(zip(stamps.tolist(), aligned)))
-    trees, _ = trees_on_map(points, config, landmarks=landmarks)
-    evaluation = evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
-                              [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth_poses[:, :3, 3],
-                              max_distance_m=config.slam.map_max_range)
-    doubling = stem_doubling(pipeline, stamps, aligned, truth_xy, config)
+    T_base_lidar = pipeline.extrinsics.T_base_lidar
+    points, views = placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar)
+    ground, boxes = map_trees(points, config)
+
+    def scored(viewpoints):
+        trees, _ = trees_on_map(points, config, landmarks=landmarks, ground=ground, boxes=boxes, viewpoints=viewpoints)
+        return evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
+                            [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth_poses[:, :3, 3],
+                            max_distance_m=config.slam.map_max_range)
+
+    evaluation = scored(None)
+    passes = pass_clouds_of(detection_clouds, stamps, aligned, config.slam.map_voxel, T_base_lidar)
+    doubling, doubled = fitted_doubling(passes, ground, boxes, truth_xy, config)
+    detector = detector_doubling(pipeline, stamps, aligned, truth_xy, config)
     row = {"variant": name, "ape_rmse_m": round(ape["ape_rmse"], 4), "ape_max_m": round(ape["ape_max"], 4)}
     row.update(evaluation.summary())
-    row["doubling_n"] = int(len(doubling))
-    row["doubling_median_cm"] = round(100 * float(np.median(doubling)), 2) if len(doubling) else None
-    row["doubling_p95_cm"] = round(100 * float(np.percentile(doubling, 95)), 2) if len(doubling) else None
+    if use_viewpoints:  # the same map's DBH with each point's lidar position given to the fits
+        with_views = scored(views).summary()
+        row.update({f"viewpoints_{k}": with_views[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
+    for key, values in (("doubling", doubling), ("doubling_detector", detector)):
+        row[f"{key}_n"] = int(len(values))
+        row[f"{key}_median_cm"] = round(100 * float(np.median(values)), 2) if len(values) else None
+        row[f"{key}_p95_cm"] = round(100 * float(np.percentile(values, 95)), 2) if len(values) else None
+    # per tree (truth index): DBH error and offset (cm), fitted doubling (cm), for the diagnosis of where errors come from
+    pairs = evaluation.pairs
+    row["per_tree"] = {int(t): {"error_cm": round(100 * float(e), 3), "offset_cm": round(100 * float(o), 2),
+                                "min_distance_m": round(float(d), 2)}
+                       for t, e, o, d in zip(pairs["truth_index"], pairs["error_m"], pairs["offset_m"], pairs["min_distance_m"])}
+    for t, d in zip(doubled.tolist(), doubling.tolist()):
+        row["per_tree"].setdefault(int(t), {})["doubling_cm"] = round(100 * d, 2)
     return row
 
 
@@ -229,6 +331,8 @@ def main() -> None:
     parser.add_argument("--cache", default="", help="pickle of the front-end recording per site (SITE is replaced), "
                         "written when missing, and of the trunk detections next to it: replays skip the front end "
                         "and the detector")
+    parser.add_argument("--viewpoints", action="store_true", help="also score the map DBH with each point's lidar "
+                        "position given to the fits (``estimate_trees(viewpoints=)``: viewpoints_* columns)")
     parser.add_argument("--variants", default="", help="JSON list of [name, graph-config overrides] replacing the "
                         "ablations, e.g. [[\"+loop closure\", {}]]")
     args = parser.parse_args()
@@ -248,6 +352,7 @@ def main() -> None:
         cache = args.cache.replace("SITE", site) if args.cache else ""
         config, sim, pipeline, events, front_seconds = load_or_record(site, args.speed, args.seed, args.duration, cache)
         frames = [m for k, m in events if k == "frame"]
+        detection_clouds = {float(f.stamp): f.detection_cloud_base for f in frames}
         stamps, front = np.array([f.stamp for f in frames]), np.stack([f.T_world_base for f in frames])
         duration = stamps[-1] - stamps[0]
         print(f"# {site}: {len(stamps)} scans, {duration:.0f} s, front end {front_seconds:.0f} s ({duration / front_seconds:.2f}x real time)", flush=True)
@@ -266,14 +371,16 @@ def main() -> None:
         detector.save()
         results.append(("truth poses", stamps, sim.base_poses(stamps), [], {}))
         for name, s, p, landmarks, info in results:
-            row = {"site": site, **evaluate_variant(name, s, p, landmarks, sim, pipeline, config), **info}
+            row = {"site": site, **evaluate_variant(name, s, p, landmarks, sim, pipeline, config, detection_clouds,
+                                                    args.viewpoints), **info}
             rows.append(row)
-            print(json.dumps(row), flush=True)
+            print(json.dumps({k: v for k, v in row.items() if k != "per_tree"}), flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=1)
     print()
-    header = ["site", "variant", "ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm", "loop_closures", "landmarks"]
+    header = ["site", "variant", "ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm",
+              "doubling_detector_median_cm", "doubling_detector_p95_cm", "loop_closures", "landmarks"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for row in rows:

@@ -37,24 +37,35 @@ def _keep_landmark_ids(trees: list[TreeRecord], landmarks: list[TreeRecord]) -> 
     return out
 
 
-def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | None = None) -> tuple[list[TreeRecord], list]:
+def map_trees(map_points: np.ndarray, config) -> tuple:
+    """The map's ground model (``dbh.ground.build_dtm``) and one box per automatically detected trunk."""
+    from dbh.ground import build_dtm
+    from dbh.segment import boxes_from_detections, detect_trunks
+
+    points = np.asarray(map_points, np.float32)
+    ground = build_dtm(points, config.dbh.ground)
+    return ground, boxes_from_detections(detect_trunks(points, ground, config.dbh))
+
+
+def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | None = None, *, ground=None,
+                 boxes=None, viewpoints: np.ndarray | None = None) -> tuple[list[TreeRecord], list]:
     """DBH library results on the map: ground model, automatic trunk detection, the default DBH method.
 
+    ``ground`` and ``boxes`` (from ``map_trees``) are computed when not given; ``viewpoints (N, 3)``, optional,
+    each map point's sensor position (m), for the fit's range-noise model (``dbh.estimate.estimate_trees``).
     Returns the trees as ``TreeRecord`` (what the service publishes) and as the library's ``TreeDbh``
     (what ``trees.csv`` holds), both with the landmark ids (graph mode) where a landmark matches.
     """
     from dataclasses import replace
 
     from dbh.estimate import estimate_trees
-    from dbh.ground import build_dtm
-    from dbh.segment import boxes_from_detections, detect_trunks
 
     points = np.asarray(map_points, np.float32)
-    ground = build_dtm(points, config.dbh.ground)
-    boxes = boxes_from_detections(detect_trunks(points, ground, config.dbh))
+    if ground is None or boxes is None:
+        ground, boxes = map_trees(points, config)
     if not boxes:
         return [], []
-    estimates = estimate_trees(points, boxes, ground, config.dbh)
+    estimates = estimate_trees(points, boxes, ground, config.dbh, viewpoints=viewpoints)
     records = [TreeRecord(int(e.tree_id), float(e.x), float(e.y), float(e.z_ground), float(e.dbh_m), float(e.dbh_sigma_m), str(e.status)) for e in estimates]
     records = _keep_landmark_ids(records, landmarks or [])
     estimates = [replace(e, tree_id=r.tree_id, extra={**e.extra, "n_observations": r.n_observations}) for e, r in zip(estimates, records)]

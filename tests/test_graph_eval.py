@@ -1,0 +1,65 @@
+"""The graph evaluation bench's stem-doubling measure: axes fitted on each pass, and a known doubling found again."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim  # noqa: F401  (sim before treeslam.config)
+
+
+@pytest.fixture(scope="module")
+def graph_eval():
+    path = Path(__file__).resolve().parents[1] / "bench" / "graph_eval.py"
+    spec = importlib.util.spec_from_file_location("graph_eval", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def _two_passes(seed: int = 3):
+    """A 24 m plot of 20 stems seen from opposite sides on two passes (200 degree arcs, 7 mm noise), with ground."""
+    from dbh.synthetic import boxes_for, make_forest, stem_points, terrain_height
+
+    slope, bumps = 0.05, 0.1
+    _, trees = make_forest(n_trees=20, size_m=24.0, seed=seed, slope=slope, bumps=bumps, n_shrubs=0, branches_per_tree=0)
+    rng = np.random.default_rng(seed)
+    gxy = rng.uniform(0, 24.0, (60000, 2))
+    ground = np.column_stack([gxy, terrain_height(gxy, slope, bumps) + rng.normal(0, 0.01, len(gxy))])
+    passes = []
+    for view in (0.0, np.pi):
+        stems = [stem_points(rng, np.array([t.x, t.y, t.z_ground - 0.2]), t.dbh_m, t.lean_deg, t.lean_azimuth, 4000,
+                             200.0, 0.007, (0.0, 3.5), view_azimuth=view) for t in trees]
+        passes.append(np.concatenate([ground[len(passes)::2]] + stems).astype(np.float32))
+    truth_xy = []
+    for t in trees:  # the stem axis at breast height
+        lean = np.radians(t.lean_deg)
+        shift = (1.3 + 0.2) * np.tan(lean)
+        truth_xy.append([t.x + shift * np.cos(t.lean_azimuth), t.y + shift * np.sin(t.lean_azimuth)])
+    return passes, trees, np.array(truth_xy), boxes_for(trees, half_width_m=0.3, slope=slope, bumps=bumps)
+
+
+@pytest.mark.parametrize("shift_m", [0.0, 0.03])
+def test_fitted_doubling_finds_a_known_shift_of_the_last_pass(graph_eval, shift_m):
+    """Two passes of the same stems (as two scans with identity poses): the doubling measured on them is below
+    5 mm unshifted, and 3 cm within 5 mm when the last pass is moved 3 cm (along x+y/2)."""
+    from dbh.ground import build_dtm
+    from treeslam.config import load_config
+
+    config = load_config()
+    passes, trees, truth_xy, boxes = _two_passes()
+    clouds = {0.0: passes[0], 1.0: passes[1]}
+    stamps = np.array([0.0, 1.0])
+    poses = np.stack([np.eye(4), np.eye(4)])
+    offset = shift_m * np.array([1.0, 0.5, 0.0]) / np.hypot(1.0, 0.5)
+    placed = graph_eval.pass_clouds_of(clouds, stamps, poses, config.slam.map_voxel, np.eye(4), pass_fraction=0.5,
+                                       shift_last=offset)
+    ground = build_dtm(np.concatenate([placed[0][0], placed[1][0]]), config.dbh.ground)
+    doubling, which = graph_eval.fitted_doubling(placed, ground, boxes, truth_xy, config)
+    assert len(doubling) >= 0.9 * len(trees)
+    assert len(set(which.tolist())) == len(which)
+    assert abs(np.median(doubling) - shift_m) < 0.005
+    assert np.percentile(np.abs(doubling - shift_m), 90) < 0.01
