@@ -54,11 +54,11 @@ def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
         last_wall, last_cpu = now_wall, now_cpu
         t_first = t if t_first is None else t_first
         if t - t_first >= 60.0 * (len(rss) + 1) - 1e-6:
-            rss.append((round(t - t_first), rss_mb()))
+            rss.append((round(t - t_first), rss_mb(), len(pipeline.map)))
         if max_scans and len(wall) >= max_scans:
             break
     total_wall, total_cpu = time.perf_counter() - start_wall, time.process_time() - start_cpu
-    rss.append((round(t - t_first), rss_mb()))
+    rss.append((round(t - t_first), rss_mb(), len(pipeline.map)))
     f0 = time.perf_counter()
     result = pipeline.finish()
     stats = result.stats
@@ -117,7 +117,7 @@ def report(r: dict) -> None:
                for m in range((n + 599) // 600)]
     print("median per scan by simulated minute, wall/CPU ms:", ", ".join(minutes))
     print("stage seconds (all scans):", {k: round(v, 1) for k, v in r["stages"].items()})
-    print("RSS MB per simulated minute:", ", ".join(f"{t} s: {m:.0f}" for t, m in r["rss"]),
+    print("RSS MB (map voxels, millions) per simulated minute:", ", ".join(f"{t} s: {m:.0f} ({v / 1e6:.2f})" for t, m, v in r["rss"]),
           f"| peak {r['peak_rss_mb']:.0f} MB | map {r['map_points']} points | finish (map rebuild + DBH) {r['finish_s']:.1f} s")
 
 
