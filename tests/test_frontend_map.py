@@ -112,3 +112,62 @@ def test_graph_mode_map_clouds_follow_the_area_not_the_time_standing_still():
     assert total < 6 * first, (first, total)  # one full copy per sweep would be 30x
     # saturating, not linear: the noise still finds a few new voxels, but the last second adds a fraction of the first
     assert kept[-1] - kept[-11] < 0.3 * (kept[9] - kept[0] + first), kept
+
+
+def test_recent_voxel_set_forgets_after_its_window_but_not_while_in_view():
+    """W = 30 s: a scene in view every second stays covered for 200 s (a stop adds nothing after its first scan),
+    a revisit after a gap longer than W is all new again, a third pass adds nothing, a checkpoint resumes the same epochs."""
+    from slam.localmap import RecentVoxelSet
+
+    rng = np.random.default_rng(5)
+    scene = rng.uniform(0.0, 1.0, size=(4000, 3))
+    vs = RecentVoxelSet(0.02, window_s=30.0)
+    kept, fresh = vs.insert(scene, 0.0)
+    assert fresh.all() and len(kept) == len(np.unique(voxel_keys(scene, 0.02)))
+    assert sum(int(vs.insert(scene, float(t))[1].sum()) for t in range(1, 201)) == 0
+    again = RecentVoxelSet.from_state(pickle.loads(pickle.dumps(vs.state())), window_s=30.0)
+    assert len(again) == len(vs) and not again.insert(scene, 201.0)[1].any()
+    assert vs.insert(scene, 240.0)[1].all()  # 40 s without a look: forgotten, the revisit keeps its own sampling
+    assert not vs.insert(scene, 300.0)[1].any()  # a third pass: two passes per voxel at most (max_passes=2)
+    other = scene + 5.0  # never seen: new at any time
+    assert vs.insert(other, 241.0)[1].all() and not vs.insert(other, 242.0)[1].any()
+
+
+def test_graph_map_keeps_both_passes_of_a_stem_after_the_pose_correction():
+    """Two passes over a 15 cm stem 120 s apart; the front end has drifted 4 cm on the second. The rebuilt map (true
+    poses) holds both passes' samples, every point on the true stem surface; 60 s standing still adds nothing."""
+    from slam.pipeline import Pipeline
+    from treeslam.config import load_config
+    from treeslam.geometry import transform_points
+
+    rng = np.random.default_rng(7)
+
+    def stem(n):  # points on a vertical cylinder of radius 0.15 m at the world origin
+        a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.5, 2.0, n)
+        return np.c_[0.15 * np.cos(a), 0.15 * np.sin(a), z]
+
+    def pose(x, y):
+        T = np.eye(4)
+        T[:2, 3] = x, y
+        return T
+
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "graph", "map_coverage_window_s": 30.0}}))
+    true_pose = pose(-5.0, 0.0)
+    passes = [(0.0, pose(-5.0, 0.0), stem(2000)), (120.0, pose(-5.0, 0.04), stem(2000))]  # (stamp, front-end pose, world points)
+    def map_stage(stamp, front, world):  # the pipeline's graph-mode map stage: base-frame points, placed with the front end's pose
+        base = transform_points(np.linalg.inv(true_pose), world)
+        first, fresh = pipeline.map.insert(transform_points(front, base), stamp)
+        if fresh.any():
+            pipeline._clouds.append((stamp, base[first][fresh].astype(np.float32)))
+
+    for stamp, front, world in passes:
+        map_stage(stamp, front, world)
+    assert len(pipeline._clouds[1][1]) == len(np.unique(voxel_keys(passes[1][2], 0.02)))  # nothing dropped: the window passed
+    rebuilt = pipeline.map_points({0.0: true_pose, 120.0: true_pose})
+    radius = np.linalg.norm(rebuilt[:, :2], axis=1)
+    np.testing.assert_allclose(radius, 0.15, atol=1e-4)  # every point on the true surface, none 4 cm off
+    assert len(rebuilt) == sum(len(np.unique(voxel_keys(w, 0.02))) for _, _, w in passes)  # both passes, one point per voxel each
+    before = sum(len(c) for _, c in pipeline._clouds)
+    for t in np.arange(121.0, 181.0, 0.5):  # 60 s standing still (> W): the same sweep adds nothing
+        map_stage(float(t), passes[1][1], passes[1][2])
+    assert sum(len(c) for _, c in pipeline._clouds) == before and len(pipeline._clouds) == 2
