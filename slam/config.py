@@ -53,10 +53,5 @@ class SlamConfig(StrictModel):
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
     map_max_range: float = Field(30.0, gt=1, le=300)
     """Only points within this range of the lidar go into the output map (DBH needs near stems), metres."""
-    map_coverage_window_s: float = Field(30.0, gt=0, le=3600)
-    """Graph mode: a 2 cm voxel counts as mapped only if a scan filled it within about this long (two epochs of half
-    of it), seconds. A stem stays within the 16 m detection range for ~30 s at 1 m/s, so one pass keeps it covered
-    while a revisit after a loop keeps its own full sampling (two passes per voxel at most, joined after the optimised
-    placement)."""
     graph: GraphConfig = GraphConfig()
     """The GTSAM back end (``mode: graph``), see ``slam/graph/config.py``."""

@@ -5,9 +5,8 @@ radius of the vehicle (so its memory follows the area, not the drive time),
 turned into a small_gicp GICP target every few scans. ``VoxelMap`` is the output map: one point per
 ``voxel`` (2 cm = the paper's one point per 8 cm^3), kept in a hash of packed
 integer voxel keys, so its memory grows with the mapped area only. ``VoxelSet``
-marks which 2 cm voxels are mapped (one bit each); ``RecentVoxelSet`` (two of
-them) is graph mode's coverage map, which forgets after a window, so that each
-scan keeps only the voxels not seen recently for the rebuild from optimised poses.
+is graph mode's coverage map: which 2 cm voxels are mapped (one bit each), so
+that each scan keeps only its new voxels for the rebuild from optimised poses.
 """
 
 from __future__ import annotations
@@ -263,20 +262,6 @@ class VoxelSet:
         first = np.flatnonzero(picked)
         return first, is_fresh[first]
 
-    def holds(self, points_world: np.ndarray) -> np.ndarray:
-        """Bool (N,): whether the voxel of each world point (N,3) is held (a lookup: the set is left as it was)."""
-        if len(points_world) == 0 or self._n_blocks == 0:
-            return np.zeros(len(points_world), bool)
-        keys = self._voxel_keys(np.asarray(points_world))
-        block = keys >> _LOCAL_VOXEL_BITS
-        pos = np.minimum(np.searchsorted(self._block_keys, block), len(self._block_keys) - 1)
-        known = self._block_keys[pos] == block
-        local = keys[known] & ((1 << _LOCAL_VOXEL_BITS) - 1)
-        byte = self._block_ids[pos[known]] * _BLOCK_BYTES + (local >> 3)
-        out = np.zeros(len(keys), bool)
-        out[known] = (self._bits[byte] & np.left_shift(1, local & 7).astype(np.uint8)) != 0
-        return out
-
     def points(self) -> np.ndarray:
         """The centre of every voxel held, float32 (M,3) (the set keeps no points)."""
         out = []
@@ -320,90 +305,6 @@ class VoxelSet:
     @property
     def nbytes(self) -> int:
         return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes)
-
-
-class RecentVoxelSet:
-    """A coverage map that forgets: a voxel counts as held if a scan filled it within the last ``window_s``
-    (graph mode's coverage map).
-
-    Two ``VoxelSet`` epochs of ``window_s / 2``: a voxel is fresh if neither holds it; each insert refreshes its
-    voxels in the current epoch, and at the epoch boundary the current one becomes the previous one (the older is
-    dropped). So an area in view stays covered (a stop adds nothing), and a revisit after more than ``window_s``
-    keeps its own full sampling, up to ``max_passes`` passes per voxel: one ``VoxelSet`` per pass count (a voxel in
-    the k-th has been new k+1 times) drops the later passes, so the points kept are bounded by the area times
-    ``max_passes``, not the drive time (the pass layers: 2-3 bytes per voxel of the area).
-    """
-
-    def __init__(self, voxel: float, window_s: float, max_passes: int = 2) -> None:
-        self.voxel = voxel
-        self.window_s = float(window_s)
-        self._current = VoxelSet(voxel)
-        self._previous = VoxelSet(voxel)
-        self._passes = [VoxelSet(voxel) for _ in range(max_passes)]
-        self._epoch_start: float | None = None
-
-    def _rotate(self, stamp: float) -> None:
-        """Start a new epoch when the current one is ``window_s / 2`` old (both are dropped after a gap of ``window_s``)."""
-        if self._epoch_start is None:
-            self._epoch_start = stamp
-            return
-        age = stamp - self._epoch_start
-        if age < self.window_s / 2:
-            return
-        self._previous = self._current if age < self.window_s else VoxelSet(self.voxel)
-        self._current = VoxelSet(self.voxel)
-        self._epoch_start = stamp
-
-    def insert(self, points_world: np.ndarray, stamp: float) -> tuple[np.ndarray, np.ndarray]:
-        """Mark the voxels of world points (N,3) seen at ``stamp`` (s); returns ``(first, fresh)`` as ``VoxelSet.insert``,
-        ``fresh`` True for the voxels neither epoch held (each reported once per ``window_s`` at most) on their first
-        ``max_passes`` passes."""
-        self._rotate(float(stamp))
-        first, fresh = self._current.insert(points_world)
-        if fresh.any():
-            candidates = np.flatnonzero(fresh)
-            points = np.asarray(points_world)[first[candidates]]  # one per voxel: each layer's ``first`` is the identity
-            if len(self._previous):
-                recent = self._previous.holds(points)
-                fresh[candidates[recent]] = False
-                candidates, points = candidates[~recent], points[~recent]
-            todo = np.arange(len(candidates))
-            for layer in self._passes:  # the voxel's pass: the first layer that did not hold it yet
-                if not len(todo):
-                    break
-                new_here = layer.insert(points[todo])[1]
-                todo = todo[~new_here]
-            fresh[candidates[todo]] = False  # seen on max_passes passes already
-        return first, fresh
-
-    def state(self) -> dict:
-        """Plain data to resume from: both epochs' ``VoxelSet.state()`` and the current epoch's start (s)."""
-        return {"voxel": self.voxel, "window_s": self.window_s, "epoch_start": self._epoch_start,
-                "current": self._current.state(), "previous": self._previous.state(),
-                "passes": [layer.state() for layer in self._passes]}
-
-    @classmethod
-    def from_state(cls, state: dict, window_s: float) -> "RecentVoxelSet":
-        """The set ``state()`` saved, forgetting after ``window_s``; a plain ``VoxelSet.state()`` (a checkpoint from
-        before the forgetting map) becomes the current epoch and the first pass."""
-        if "current" not in state:
-            state = {"voxel": state["voxel"], "epoch_start": None, "current": state,
-                     "previous": VoxelSet(float(state["voxel"])).state(), "passes": [state]}
-        out = cls(float(state["voxel"]), window_s)
-        out._current = VoxelSet.from_state(state["current"])
-        out._previous = VoxelSet.from_state(state["previous"])
-        out._epoch_start = state["epoch_start"]
-        for k, layer in enumerate(state["passes"][: len(out._passes)]):
-            out._passes[k] = VoxelSet.from_state(layer)
-        return out
-
-    def __len__(self) -> int:
-        """Voxels held, summed over the two epochs and the pass layers."""
-        return len(self._current) + len(self._previous) + sum(len(layer) for layer in self._passes)
-
-    @property
-    def nbytes(self) -> int:
-        return self._current.nbytes + self._previous.nbytes + sum(layer.nbytes for layer in self._passes)
 
 
 class LocalMap:

@@ -23,7 +23,7 @@ import numpy as np
 from slam.backend import OdometryBackend, make_backend
 from slam.deskew import deskew_scan
 from slam.frame import Extrinsics, Frame
-from slam.localmap import LocalMap, RecentVoxelSet, VoxelMap
+from slam.localmap import LocalMap, VoxelMap, VoxelSet
 from slam.motion import MotionPrior
 from slam.registration import preprocess, register_scan
 from slam.types import ImuSample, OdomSample, Scan, TreeRecord
@@ -81,7 +81,7 @@ class PipelineState:
     motion: dict
     local_map: dict
     map_points: np.ndarray | dict
-    """icp mode: the output map's points; graph mode: the coverage map's ``RecentVoxelSet.state()``."""
+    """icp mode: the output map's points; graph mode: the coverage map's ``VoxelSet.state()``."""
     clouds: list
     backend: object
     trees: list
@@ -108,9 +108,8 @@ class Pipeline:
         self.map = self._empty_map()
         self._clouds: list[tuple[float, np.ndarray]] = []
         """Graph mode: per-scan map clouds (base frame) to rebuild the map from the optimised poses. Each keeps only
-        the points whose voxel ``self.map`` (placed with the poses known then) was not filled within the last
-        ``map_coverage_window_s``: a stop or one pass adds each voxel once, a revisit after the window its own full
-        sampling (two passes per voxel at most), so their total follows the mapped area, not the drive time."""
+        the points whose voxel ``self.map`` (placed with the poses known then) did not hold yet, so their total
+        follows the mapped area, not the drive time: a revisit or a stop adds next to nothing."""
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -231,7 +230,7 @@ class Pipeline:
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = cloud_base[ranges <= slam.map_max_range]
                 if self._keep_clouds:  # one pass: the scan's 2 cm voxels (in the map frame) and which of them are new
-                    first, fresh = self.map.insert(transform_points(T, near.astype(np.float64)), stamp)
+                    first, fresh = self.map.insert(transform_points(T, near.astype(np.float64)))
                     detection_cloud = near[first]
                     if fresh.any():
                         self._clouds.append((stamp, detection_cloud[fresh]))
@@ -254,11 +253,10 @@ class Pipeline:
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
 
-    def _empty_map(self) -> VoxelMap | RecentVoxelSet:
-        """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map (a ``RecentVoxelSet``,
+    def _empty_map(self) -> VoxelMap | VoxelSet:
+        """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map (a ``VoxelSet``,
         no points) that decides which points of a scan are new (placed with the front end's poses)."""
-        slam = self.config.slam
-        return RecentVoxelSet(slam.map_voxel, slam.map_coverage_window_s) if self._keep_clouds else VoxelMap(slam.map_voxel)
+        return VoxelSet(self.config.slam.map_voxel) if self._keep_clouds else VoxelMap(self.config.slam.map_voxel)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
@@ -281,7 +279,7 @@ class Pipeline:
             T_prev=None if self._T_prev is None else self._T_prev.copy(), t_prev=self._t_prev,
             recent_odom=list(self._recent_odom), motion=self.motion.state(),
             local_map=self.local_map.state(),
-            map_points=self.map.state() if isinstance(self.map, RecentVoxelSet) else self.map.points().copy(),
+            map_points=self.map.state() if isinstance(self.map, VoxelSet) else self.map.points().copy(),
             clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
             consecutive_fallbacks=self._consecutive_fallbacks,
         )
@@ -308,7 +306,7 @@ class Pipeline:
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
         if isinstance(state.map_points, dict):  # graph mode: the coverage map's own state
-            self.map = RecentVoxelSet.from_state(state.map_points, self.config.slam.map_coverage_window_s)
+            self.map = VoxelSet.from_state(state.map_points)
         else:
             self.map = self._empty_map()
             self.map.insert(state.map_points)
@@ -336,10 +334,9 @@ class Pipeline:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
         (``poses_by_stamp``, else its current trajectory).
 
-        The graph-mode clouds hold about one point per ``map_voxel`` per pass over an area (the coverage map forgets
-        after ``map_coverage_window_s``), so the rebuild moves them and joins them without a second thinning: every
-        pass keeps its own sampling of a stem, and re-voxelising after a sub-voxel pose correction would merge about a
-        fifth of each pass's points (thinned, the mature loop's DBH RMSE is 0.95 cm against 0.87, docs/slam-graph.md)."""
+        The graph-mode clouds already hold about one point per ``map_voxel`` (each kept only its new voxels), so
+        the rebuild moves them and joins them without a second thinning: re-voxelising a one-point-per-voxel set
+        after a sub-voxel pose correction would merge about a fifth of its points."""
         if not self._keep_clouds:
             return self.map.points()
         if poses_by_stamp is None:  # the back end's current poses
