@@ -59,25 +59,43 @@ class DbhEvaluation:
 
 
 def match_trees(estimate_xy: np.ndarray, truth_xy: np.ndarray, gate_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Optimal one-to-one matching of estimates to truth by horizontal distance; pairs farther than ``gate_m`` are dropped."""
+    """Optimal one-to-one matching of estimates to truth by horizontal distance; pairs farther than ``gate_m`` are dropped.
+
+    Returns (truth indices, estimate indices), sorted by truth index. The assignment is solved on each
+    connected group of pairs within the gate, so thousands of trees cost no dense N x M matrix.
+    """
     estimate_xy = np.asarray(estimate_xy, float).reshape(-1, 2)
     truth_xy = np.asarray(truth_xy, float).reshape(-1, 2)
+    none = np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(estimate_xy) == 0 or len(truth_xy) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return none
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    # a sparse cost: only pairs within the gate can match, everything else costs more than any real pair
-    tree = cKDTree(truth_xy)
-    big = 1e6
-    cost = np.full((len(truth_xy), len(estimate_xy)), big)
-    neighbours = tree.query_ball_point(estimate_xy, gate_m)
-    for j, near in enumerate(neighbours):
-        if near:
-            near = np.asarray(near)
-            cost[near, j] = np.linalg.norm(truth_xy[near] - estimate_xy[j], axis=1)
-    rows, cols = linear_sum_assignment(cost)
-    keep = cost[rows, cols] <= gate_m
-    return rows[keep], cols[keep]
+    pairs = cKDTree(truth_xy).sparse_distance_matrix(cKDTree(estimate_xy), gate_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return none
+    rows, cols, dist = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), pairs["v"]
+    n_truth = len(truth_xy)
+    graph = coo_matrix((np.ones(len(rows)), (rows, n_truth + cols)), shape=(n_truth + len(estimate_xy),) * 2)
+    _, label = connected_components(graph, directed=False)
+    group = label[rows]
+    order = np.argsort(group, kind="stable")
+    bounds = np.flatnonzero(np.diff(group[order])) + 1
+    matched_truth, matched_estimate = [], []
+    for members in np.split(order, bounds):  # one small assignment per group of neighbouring trees
+        r_ids, r = np.unique(rows[members], return_inverse=True)
+        c_ids, c = np.unique(cols[members], return_inverse=True)
+        cost = np.full((len(r_ids), len(c_ids)), 1e6)  # a pair outside the gate costs more than any real one
+        cost[r, c] = dist[members]
+        best_r, best_c = linear_sum_assignment(cost)
+        keep = cost[best_r, best_c] <= gate_m
+        matched_truth.append(r_ids[best_r[keep]])
+        matched_estimate.append(c_ids[best_c[keep]])
+    truth_index, estimate_index = np.concatenate(matched_truth), np.concatenate(matched_estimate)
+    order = np.argsort(truth_index)
+    return truth_index[order], estimate_index[order]
 
 
 def min_observation_distance(truth_xy: np.ndarray, trajectory_xyz: np.ndarray) -> np.ndarray:

@@ -270,12 +270,12 @@ class ServiceCore:
         """The ``MapResult`` trees of a finished run: ids matched to the published ones by nearest stem
         (graph mode already keeps landmark ids), published where they changed; returns them with the
         ids the service published (what ``trees.csv`` must show too)."""
-        from slam.trees import _keep_landmark_ids  # the front end's nearest-stem id matching
+        from slam.trees import keep_landmark_ids
 
         current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
         trees = list(trees)
         if self.config.slam.mode != "graph" and current and trees:
-            trees = _keep_landmark_ids(trees, current)
+            trees = keep_landmark_ids(trees, current)
         changed = [t for t in trees if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
         self.publish_trees(changed)
         return self._records(trees)

@@ -2,7 +2,7 @@
 
 Automatic trunk segmentation and the configured DBH method run on the map; when
 the back end has landmarks (graph mode), each tree keeps the id and
-observation count of the nearest landmark within ``LANDMARK_MATCH_M``.
+observation count of the landmark it matches (optimal one-to-one within ``LANDMARK_MATCH_M``).
 """
 
 from __future__ import annotations
@@ -15,22 +15,28 @@ from slam.types import TreeRecord
 LANDMARK_MATCH_M = 0.5
 
 
-def _keep_landmark_ids(trees: list[TreeRecord], landmarks: list[TreeRecord]) -> list[TreeRecord]:
+def keep_landmark_ids(trees: list[TreeRecord], landmarks: list[TreeRecord]) -> list[TreeRecord]:
+    """Each tree takes the id of the landmark (published tree) it matches, by an optimal one-to-one assignment
+    on the horizontal distance gated at ``LANDMARK_MATCH_M``; the others get new ids past every landmark's.
+
+    Joint, not greedy: a neighbouring or doubled stem processed first must not take the id of a stem that
+    sits closer to the landmark (the id would jump to another stem).
+    """
     if not landmarks or not trees:
         return trees
     from dataclasses import replace
 
-    from scipy.spatial import cKDTree
+    from dbh.evaluate import match_trees
 
-    lm_xy = np.array([[lm.x, lm.y] for lm in landmarks])
-    dist, idx = cKDTree(lm_xy).query(np.array([[t.x, t.y] for t in trees]))
-    taken: set[int] = set()
+    landmark_index, tree_index = match_trees(np.array([[t.x, t.y] for t in trees]),
+                                             np.array([[lm.x, lm.y] for lm in landmarks]), LANDMARK_MATCH_M)
+    matched = dict(zip(tree_index.tolist(), landmark_index.tolist()))
     out = []
     next_id = max(lm.tree_id for lm in landmarks) + 1
-    for tree, d, i in zip(trees, dist, idx):
-        if d <= LANDMARK_MATCH_M and int(i) not in taken:
-            taken.add(int(i))
-            out.append(replace(tree, tree_id=landmarks[i].tree_id, n_observations=landmarks[i].n_observations))
+    for i, tree in enumerate(trees):
+        if i in matched:
+            lm = landmarks[matched[i]]
+            out.append(replace(tree, tree_id=lm.tree_id, n_observations=lm.n_observations))
         else:
             out.append(replace(tree, tree_id=next_id))
             next_id += 1
@@ -67,6 +73,6 @@ def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | N
         return [], []
     estimates = estimate_trees(points, boxes, ground, config.dbh, viewpoints=viewpoints)
     records = [TreeRecord(int(e.tree_id), float(e.x), float(e.y), float(e.z_ground), float(e.dbh_m), float(e.dbh_sigma_m), str(e.status)) for e in estimates]
-    records = _keep_landmark_ids(records, landmarks or [])
+    records = keep_landmark_ids(records, landmarks or [])
     estimates = [replace(e, tree_id=r.tree_id, extra={**e.extra, "n_observations": r.n_observations}) for e, r in zip(estimates, records)]
     return records, estimates

@@ -188,3 +188,35 @@ def test_dbh_and_evaluate_commands_end_to_end(tmp_path, small_forest, capsys):
     far.write_text("tree_id,xmin,ymin,zmin,xmax,ymax,zmax\n1,500,500,0,501,501,3\n")
     assert run_cli(["dbh", "--map", str(paths["ply"]), "--boxes", str(far), "--out", str(tmp_path / "far_trees.csv"), "-q"]) == 0
     assert read_trees_csv(tmp_path / "far_trees.csv")["status"] == ["outside_map"]
+
+
+def test_matching_by_groups_equals_one_dense_assignment():
+    """The per-group assignment finds the same total distance as one dense assignment over all trees."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0, 30, (300, 2))
+    estimates = np.vstack([truth[:250] + rng.normal(0, 0.2, (250, 2)), rng.uniform(0, 30, (60, 2))])
+    t, e = match_trees(estimates, truth, 0.5)
+    assert len(set(t.tolist())) == len(t) and len(set(e.tolist())) == len(e)
+    distance = np.linalg.norm(truth[:, None] - estimates[None], axis=2)
+    assert np.all(distance[t, e] <= 0.5)
+    cost = np.where(distance <= 0.5, distance, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    dense = cost[rows, cols] <= 0.5
+    assert len(t) == int(dense.sum())
+    assert distance[t, e].sum() == pytest.approx(cost[rows, cols][dense].sum(), abs=1e-9)
+
+
+def test_a_tree_keeps_its_id_when_a_neighbour_comes_first():
+    """A detection 0.4 m off a published stem, listed first, must not take the id of the one 0.05 m off it."""
+    from slam.trees import keep_landmark_ids
+    from slam.types import TreeRecord
+
+    def record(tree_id, x, y):
+        return TreeRecord(tree_id=tree_id, x=x, y=y, z_ground=0.0, dbh_m=0.3, dbh_sigma_m=0.01, status="ok")
+
+    published = [record(1, 0.0, 0.0), record(7, 5.0, 0.0)]
+    found = [record(0, 0.4, 0.0), record(1, 0.05, 0.0), record(2, 5.1, 0.0)]
+    ids = [t.tree_id for t in keep_landmark_ids(found, published)]
+    assert ids == [8, 1, 7]
