@@ -188,12 +188,16 @@ def axes_of_pass(pipeline, poses_by_stamp, stamps, config):
     return np.array([d.center[:2] for d in found]) if found else np.zeros((0, 2))
 
 
+def pass_stamps(stamps, pass_fraction=PASS_FRACTION):
+    """The stamps of the first pass and of the last pass: the first and last ``pass_fraction`` of the scans."""
+    k = max(int(pass_fraction * len(stamps)), 1)
+    return stamps[:k], stamps[-k:]
+
+
 def detector_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=PASS_FRACTION):
     """Per tree seen on both passes: distance (m) between its first-pass and last-pass detector axes (old measure)."""
     by_stamp = dict(zip(stamps.tolist(), poses))
-    k = max(int(pass_fraction * len(stamps)), 1)
-    first = axes_of_pass(pipeline, by_stamp, stamps[:k].tolist(), config)
-    last = axes_of_pass(pipeline, by_stamp, stamps[-k:].tolist(), config)
+    first, last = (axes_of_pass(pipeline, by_stamp, chosen.tolist(), config) for chosen in pass_stamps(stamps, pass_fraction))
     if len(first) == 0 or len(last) == 0:
         return np.zeros(0)
     out = []
@@ -267,9 +271,8 @@ def pass_clouds_of(detection_clouds, stamps, poses, voxel, T_base_lidar, pass_fr
     detection clouds, placed with ``poses`` and thinned to the map voxel; ``shift_last (3,)`` m moves the last pass
     (the check that the measure sees a known doubling)."""
     by_stamp = dict(zip(stamps.tolist(), poses))
-    k = max(int(pass_fraction * len(stamps)), 1)
     out = []
-    for chosen in (stamps[:k], stamps[-k:]):
+    for chosen in pass_stamps(stamps, pass_fraction):
         points, views = placed_clouds([(s, detection_clouds.get(s)) for s in chosen.tolist()], by_stamp, T_base_lidar)
         out.append(thinned(points, views, voxel))
     if shift_last is not None:

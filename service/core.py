@@ -127,6 +127,7 @@ class ServiceCore:
         self._last_stamp = 0.0
         self._scans_since_checkpoint = 0
         self._lock = threading.Lock()
+        self._background_jobs = hasattr(pipeline, "take_job_reports")  # a pipeline process: checkpoints and live trees run beside the scans
         self._checkpoint_pending = False
         self._live_trees_pending = False
         self.checkpoint_errors = 0
@@ -225,26 +226,34 @@ class ServiceCore:
             return False
         return time.monotonic() - self._last_live_trees >= max(interval, 4.0 * self._live_trees_cost)
 
-    def refresh_trees_from_map(self, wait: bool = False) -> list[dict]:
+    def refresh_trees_from_map(self) -> list[dict]:
         """icp mode: DBH on the map so far; publish new or changed trees (ids kept by nearest stem).
 
         A pipeline in its own process runs it as a background job on a copy of its map (``live_trees_start``:
         seconds of DBH on a large map would stall the scans); the trees are published when its report
-        comes back with a later scan, and this returns []. ``wait`` (or an in-process pipeline): here and now.
+        comes back with a later scan, and this returns []. An in-process pipeline: here and now.
         """
-        current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
+        current = self._published_records()
         self._scans_since_live_trees = 0
-        if not wait and hasattr(self.pipeline, "take_job_reports"):
+        if self._background_jobs:
             self._live_trees_pending = bool(run_on(self.pipeline, live_trees_start, self.config, current))
             return []
         start = time.monotonic()
         found = run_on(self.pipeline, live_trees, self.config, current)
         return self._live_trees_done(found, time.monotonic() - start)
 
+    def _published_records(self) -> list[TreeRecord]:
+        """The published trees as ``TreeRecord`` with the pipeline's own ids (the id offset taken off)."""
+        return [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
+
+    def _changed_records(self, trees: list[TreeRecord]) -> list[TreeRecord]:
+        """The trees (pipeline ids) that are new or differ from what was published (``_changed``)."""
+        published = self.store.snapshot().payloads
+        return [t for t in trees if _changed(published.get(t.tree_id + self.id_offset), t)]
+
     def _take_job_reports(self) -> None:
         """Act on the pipeline process's background jobs that finished (checkpoints, live trees)."""
-        take = getattr(self.pipeline, "take_job_reports", None)
-        for report in take() if take is not None else []:
+        for report in self.pipeline.take_job_reports() if self._background_jobs else []:
             if report["kind"] == "checkpoint":
                 self._checkpoint_done(report)
             elif report["error"] is not None:
@@ -262,7 +271,7 @@ class ServiceCore:
         if not n_points:
             return []
         found = [replace(t, updated_at=self._last_stamp) for t in found]
-        changed = [t for t in found if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
+        changed = self._changed_records(found)
         log.info("live trees: %d on the map (%d points), %d changed", len(found), n_points, len(changed))
         return self.publish_trees(changed)
 
@@ -272,12 +281,11 @@ class ServiceCore:
         ids the service published (what ``trees.csv`` must show too)."""
         from slam.trees import keep_landmark_ids
 
-        current = [_record(p, -self.id_offset) for p in self.store.snapshot().payloads.values()]
+        current = self._published_records()
         trees = list(trees)
         if self.config.slam.mode != "graph" and current and trees:
             trees = keep_landmark_ids(trees, current)
-        changed = [t for t in trees if _changed(self.store.snapshot().payloads.get(t.tree_id + self.id_offset), t)]
-        self.publish_trees(changed)
+        self.publish_trees(self._changed_records(trees))
         return self._records(trees)
 
     def _maybe_checkpoint(self, force: bool = False) -> None:
@@ -292,8 +300,8 @@ class ServiceCore:
             return
         self._take_job_reports()
         # at least 10x the last checkpoint's duration apart: checkpoints never take over 10% of the time
-        wait = max(self.service.state.checkpoint_interval_s, 10.0 * (self.state.last_checkpoint_s or 0.0))
-        due = time.monotonic() - self._last_checkpoint >= wait and not self._checkpoint_pending
+        interval = max(self.service.state.checkpoint_interval_s, 10.0 * (self.state.last_checkpoint_s or 0.0))
+        due = time.monotonic() - self._last_checkpoint >= interval and not self._checkpoint_pending
         if not (force or (due and self._scans_since_checkpoint)):
             return
         self.worker.drain()  # the checkpoint holds every scan sent: their results (and _last_stamp) come first
@@ -302,17 +310,16 @@ class ServiceCore:
         self.state.commit_scan([], self._meta())  # the counters that go with this checkpoint
         if not (self._can_checkpoint and hasattr(self.pipeline, "state")):
             return
-        in_background = not force and hasattr(self.pipeline, "take_job_reports")
+        wait = force or not self._background_jobs  # else written by the pipeline's process beside the scans
         try:
-            report = run_on(self.pipeline, checkpoint_to, str(self.state.folder), self._last_stamp, {"id_offset": self.id_offset},
-                            not in_background)
+            report = run_on(self.pipeline, checkpoint_to, str(self.state.folder), self._last_stamp, {"id_offset": self.id_offset}, wait)
         except PipelineDied:
             raise
         except Exception as exc:  # e.g. a back end without state(): keep the trees, say so once
             self._can_checkpoint = False
             log.warning("the pipeline cannot checkpoint (%s): a restart will map afresh (published trees are kept)", exc)
             return
-        if isinstance(report, dict):
+        if wait:
             self._checkpoint_done(report)
         else:
             self._checkpoint_pending = bool(report)

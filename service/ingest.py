@@ -242,7 +242,7 @@ class Worker:
         back, the wait behind the scan before it included), ``child`` (the pipeline process's own time on it),
         ``on_scan`` (commit + publish), ``age`` (arrival to published)."""
         self._pipelined = hasattr(pipeline, "submit_scan")
-        self._in_flight: deque = deque()  # (envelope, scan, stamp, times, result or None) not handed to on_scan yet
+        self._in_flight: deque = deque()  # (envelope, scan, stamp, t_sent) sent to the pipeline, not handed to on_scan yet
 
     def resume_after(self, stamp: float) -> None:
         """After a restore: scans stamped at or before ``stamp`` are already mapped (counted as duplicates)."""
@@ -406,18 +406,15 @@ class Worker:
         self._last_fed["lidar"] = stamp
         t_sent = time.monotonic()
         self.latency.add("inertial_wait", t_sent - t_decoded)
-        result = None  # a pipeline in its own process: its result is taken by _collect
-        try:
-            if self._pipelined:
+        if self._pipelined:  # sent now; its result is taken by _collect, while the worker prepares the next scan
+            try:
                 self.pipeline.submit_scan(stamp, scan)
-            else:
-                result = self.pipeline.handle_scan(stamp, scan)
-        except PipelineDied:
-            raise
-        except Exception as exc:
-            self._scan_failed(stamp, exc)
-            return
-        self._in_flight.append((envelope, scan, stamp, (t_taken, t_decoded, t_sent), result))
+            except PipelineDied:
+                raise
+            except Exception as exc:
+                self._scan_failed(stamp, exc)
+                return
+        self._in_flight.append((envelope, scan, stamp, t_sent))
 
     def _scan_failed(self, stamp: float, exc: Exception) -> None:
         self.counters["pipeline_errors_lidar"] += 1
@@ -426,23 +423,21 @@ class Worker:
     def _collect(self, keep: int = 0) -> None:
         """Hand the scans in flight to ``on_scan``, oldest first (waiting for their results), until ``keep`` are left."""
         while len(self._in_flight) > keep:
-            envelope, scan, stamp, times, result = self._in_flight.popleft()
-            if result is None:
-                try:
-                    result = self.pipeline.collect_scan()
-                except PipelineDied:
-                    raise
-                except Exception as exc:
-                    self._scan_failed(stamp, exc)
-                    continue
-            self._scan_done(envelope, scan, stamp, result, times)
+            envelope, scan, stamp, t_sent = self._in_flight.popleft()
+            try:
+                result = self.pipeline.collect_scan() if self._pipelined else self.pipeline.handle_scan(stamp, scan)
+            except PipelineDied:
+                raise
+            except Exception as exc:
+                self._scan_failed(stamp, exc)
+                continue
+            self._scan_done(envelope, scan, result, t_sent)
 
     def drain(self) -> None:
         """Take every result in flight (on the worker thread, before a call that must follow them: a checkpoint)."""
         self._collect(keep=0)
 
-    def _scan_done(self, envelope: Envelope, scan, stamp: float, result, times: tuple[float, float, float]) -> None:
-        t_taken, t_decoded, t_sent = times
+    def _scan_done(self, envelope: Envelope, scan, result, t_sent: float) -> None:
         t_result = time.monotonic()
         self.latency.add("pipeline", t_result - t_sent)
         child_s = getattr(self.pipeline, "last_scan_seconds", None)

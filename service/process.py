@@ -32,6 +32,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections import Counter, deque
 from multiprocessing.connection import Connection
 
@@ -408,8 +409,6 @@ def finish_to_file(pipeline, path: str, **kwargs):
 def scan_and_stats(pipeline, t, msg):
     """``pipeline.handle_scan(t, msg)``, ``pipeline.stats()`` after it, the background jobs finished since the
     last scan, and the seconds this took (what the service needs per scan)."""
-    import time
-
     start = time.perf_counter()
     result = pipeline.handle_scan(t, msg)
     return result, pipeline.stats(), _JOBS.reports(), time.perf_counter() - start
@@ -439,8 +438,6 @@ class BackgroundJobs:
     @staticmethod
     def run_now(kind: str, fn, *args) -> dict:
         """``fn(*args)`` in this thread; its report (an exception is reported, not raised)."""
-        import time
-
         start = time.perf_counter()
         try:
             value, error = fn(*args), None
@@ -476,11 +473,13 @@ _STATE_FILES: dict = {}
 
 
 def _write_checkpoint(folder: str, pickled, stamp: float, meta: dict) -> dict:
+    """Write a ``PickledState`` through this process's connection to the state file; the report's value."""
     from service.state import ServiceState
 
     if folder not in _STATE_FILES:
         _STATE_FILES[folder] = ServiceState(folder)
-    return {"stamp": stamp, "written_s": _STATE_FILES[folder].checkpoint(pickled, stamp, meta)}
+    _STATE_FILES[folder].checkpoint(pickled, stamp, meta)
+    return {"stamp": stamp}
 
 
 def checkpoint_to(pipeline, folder: str, stamp: float, meta: dict, wait: bool = False):
@@ -492,19 +491,13 @@ def checkpoint_to(pipeline, folder: str, stamp: float, meta: dict, wait: bool = 
     Returns True once started (the report comes back with a later scan), False while the last one is
     still being written; ``wait``: written here, after any write in progress, and its report returned.
     """
-    import pickle
+    from service.state import pickle_state
 
     if wait:
         _JOBS.join("checkpoint")
     elif _JOBS.busy("checkpoint"):
         return False
-    state = pipeline.state()
-    clouds = getattr(state, "clouds", None)
-    if isinstance(clouds, list):
-        state = dataclasses.replace(state, clouds=[])
-    else:
-        clouds = None
-    pickled = (pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL), clouds)
+    pickled = pickle_state(pipeline.state())
     if wait:
         return _JOBS.run_now("checkpoint", _write_checkpoint, folder, pickled, stamp, meta)
     return _JOBS.start("checkpoint", _write_checkpoint, folder, pickled, stamp, meta)

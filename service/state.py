@@ -52,6 +52,25 @@ class StoredState:
     """``seq``, ``id_offset``, ``last_stamp``, ``checkpoint_stamp``, ``scans``..."""
 
 
+@dataclass(frozen=True)
+class PickledState:
+    """A pipeline state pickled without its per-scan clouds, which a checkpoint stores in their own table."""
+
+    blob: bytes
+    clouds: list | None
+    """``(stamp, (N,3) array)`` pairs, or None when the state has no ``clouds`` list."""
+
+
+def pickle_state(pipeline_state: object) -> PickledState:
+    """Pickle a pipeline state; its per-scan clouds (``PipelineState.clouds``, a list) are left out and kept apart."""
+    clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
+    if isinstance(clouds, list):
+        pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
+    else:
+        clouds = None
+    return PickledState(pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL), clouds)
+
+
 class ServiceState:
     """The state file of one service (thread-safe: the worker writes, status reads)."""
 
@@ -152,19 +171,12 @@ class ServiceState:
 
         The new clouds go first, in transactions of about ``chunk_bytes``; then the pickled state and the
         counters in one last transaction, which is what makes the checkpoint (``checkpoint_clouds`` says how
-        many clouds it holds). ``pipeline_state`` may come pickled already (``(bytes, clouds)``: the pipeline's
+        many clouds it holds). ``pipeline_state`` may come pickled already (a ``PickledState``: the pipeline's
         process pickles it between scans and hands the writing to a thread, ``service.process.checkpoint_to``).
         """
         start = time.perf_counter()
-        if isinstance(pipeline_state, tuple) and len(pipeline_state) == 2 and isinstance(pipeline_state[0], bytes):
-            blob, clouds = pipeline_state
-        else:
-            clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
-            if isinstance(clouds, list):
-                pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
-            else:
-                clouds = None
-            blob = pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL)
+        pickled = pipeline_state if isinstance(pipeline_state, PickledState) else pickle_state(pipeline_state)
+        blob, clouds = pickled.blob, pickled.clouds
         cloud_bytes, stamps = self._write_clouds(clouds, chunk_bytes) if clouds is not None else (0, None)
         meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob) + cloud_bytes,
                 "checkpoint_clouds": None if stamps is None else len(stamps)}

@@ -55,23 +55,26 @@ def test_a_window_longer_than_the_run_gives_the_full_smoothing_result(drifting_l
     assert np.max(np.linalg.norm(difference, axis=1)) < 1e-3
 
 
+class _Recorder:
+    """Stands in for a back end: records each ``add_*`` call ``run_scenario`` makes, as (method name, item)."""
+
+    def __init__(self):
+        self.events: list[tuple[str, object]] = []
+
+    def __getattr__(self, name: str):
+        return lambda item: self.events.append((name, item))
+
+
 def _events(scenario):
     """The scenario's IMU, odometry and frames in the order ``run_scenario`` feeds them."""
-    out, i_imu, i_odom = [], 0, 0
-    for frame in scenario.frames():
-        while i_imu < len(scenario.imu) and scenario.imu[i_imu].stamp <= frame.stamp:
-            out.append(("imu", scenario.imu[i_imu]))
-            i_imu += 1
-        while i_odom < len(scenario.odom) and scenario.odom[i_odom].stamp <= frame.stamp:
-            out.append(("odom", scenario.odom[i_odom]))
-            i_odom += 1
-        out.append(("frame", frame))
-    return out
+    recorder = _Recorder()
+    run_scenario(recorder, scenario)
+    return recorder.events
 
 
 def _feed(backend, events):
-    for kind, item in events:
-        {"imu": backend.add_imu, "odom": backend.add_odom, "frame": backend.add_frame}[kind](item)
+    for name, item in events:
+        getattr(backend, name)(item)
 
 
 def test_a_checkpoint_taken_after_marginalisation_restores_and_continues_identically():

@@ -611,18 +611,9 @@ class GraphBackend:
         for key in self._map_keys:
             self._groups.insert2(key, len(self._live_slots))
 
-    def _solver_update(self, graph: gtsam.NonlinearFactorGraph | None = None, values: gtsam.Values | None = None,
-                       force_relinearize: bool = False) -> None:
-        """ISAM2 update; new keys are filed as map keys (L, S, D) or the last keyframe's states.
-
-        With a window, every update constrains the elimination order by age (GTSAM's constrained COLAMD over the
-        re-eliminated variables): the states of older time slots first, the map keys last. Every subtree of the
-        Bayes tree then holds only states as old as its root or older, so that the oldest slot's states are
-        leaves when it leaves the window (``ISAM2.marginalizeLeaves`` needs that). COLAMD takes group numbers only
-        up to the number of variables it orders, so as many of the newest states as there are groups are re-eliminated.
-        """
-        graph = gtsam.NonlinearFactorGraph() if graph is None else graph
-        values = gtsam.Values() if values is None else values
+    def _file_new_keys(self, values: gtsam.Values) -> None:
+        """File the keys of ``values`` as map keys (L, S, D) or the newest keyframe's states, with their
+        elimination-order group when there is a window (a new keyframe's time slot may open a new group)."""
         if len(self._kf_keys) < len(self._kf_stamps):
             self._kf_keys.append([])
             if self._groups is not None and self._slot(self._kf_stamps[-1]) not in self._live_slots:
@@ -637,6 +628,20 @@ class GraphBackend:
                 self._kf_keys[-1].append(key)
                 if self._groups is not None:
                     self._groups.insert2(key, self._age_group(len(self._kf_keys) - 1))
+
+    def _solver_update(self, graph: gtsam.NonlinearFactorGraph | None = None, values: gtsam.Values | None = None,
+                       force_relinearize: bool = False) -> None:
+        """ISAM2 update with the new ``values`` (their keys filed first, ``_file_new_keys``).
+
+        With a window, every update constrains the elimination order by age (GTSAM's constrained COLAMD over the
+        re-eliminated variables): the states of older time slots first, the map keys last. Every subtree of the
+        Bayes tree then holds only states as old as its root or older, so that the oldest slot's states are
+        leaves when it leaves the window (``ISAM2.marginalizeLeaves`` needs that). COLAMD takes group numbers only
+        up to the number of variables it orders, so as many of the newest states as there are groups are re-eliminated.
+        """
+        graph = gtsam.NonlinearFactorGraph() if graph is None else graph
+        values = gtsam.Values() if values is None else values
+        self._file_new_keys(values)
         if self._groups is None:
             self.isam.update(graph, values, [], None, None, None, force_relinearize)
             return
@@ -661,7 +666,7 @@ class GraphBackend:
             return
         slot = window / 4.0
         newest = self._slot(self._kf_stamps[-1])
-        left = False
+        n_slots = len(self._live_slots)
         while len(self._live_slots) > 1 and self._live_slots[0] != newest and (self._live_slots[0] + 1) * slot < stamp - window:
             stop = int(np.searchsorted(self._kf_stamps, (self._live_slots[0] + 1) * slot, side="left"))
             self._read_poses(self._first_live_kf, stop)
@@ -673,8 +678,7 @@ class GraphBackend:
             self._first_live_kf = stop
             self._live_slots.pop(0)
             self.counters["marginalisations"] += 1
-            left = True
-        if left:
+        if len(self._live_slots) != n_slots:
             self._rebuild_groups()
 
     def _read_poses(self, start: int, stop: int) -> None:
