@@ -10,3 +10,11 @@ import pytest
 def rng() -> np.random.Generator:
     """A seeded generator so every test is reproducible."""
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def drifting_loop():
+    """1.25 laps of a 10 m circle (78 s), the front end drifts 0.3 deg/m, no trees on 150 degrees of the far side."""
+    from slam.graph.synthetic import loop_scenario
+
+    return loop_scenario(front_yaw_drift_deg_per_m=0.3, detection_noise_m=0.03, gap_deg=150.0, n_trunks=40, seed=3)

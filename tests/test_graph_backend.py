@@ -9,16 +9,8 @@ import slam.graph.backend as backend_module
 from slam.frame import Extrinsics, Frame
 from slam.graph import GraphBackend, GraphConfig
 from slam.graph.loop import LoopAttempt, LoopMatch
-from slam.graph.synthetic import loop_scenario, position_errors, run_scenario
+from slam.graph.synthetic import LIDAR_ONLY, loop_scenario, position_errors, run_scenario
 from treeslam.geometry import se3_from_xyz_rpy
-
-LIDAR_ONLY = dict(use_imu=False, use_wheel=False)
-
-
-@pytest.fixture(scope="module")
-def drifting_loop():
-    """1.25 laps of a 10 m circle, the front end drifts 0.3 deg/m, no trees on 150 degrees of the far side."""
-    return loop_scenario(front_yaw_drift_deg_per_m=0.3, detection_noise_m=0.03, gap_deg=150.0, n_trunks=40, seed=3)
 
 
 def _run(scenario, detector=None, extrinsics=None, **kwargs):

@@ -7,15 +7,7 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from slam.graph import GraphBackend, GraphConfig
-from slam.graph.synthetic import loop_scenario, position_errors, run_scenario
-
-LIDAR_ONLY = dict(use_imu=False, use_wheel=False)
-
-
-@pytest.fixture(scope="module")
-def drifting_loop():
-    """1.25 laps of a 10 m circle (78 s), the front end drifts 0.3 deg/m, no trees on 150 degrees of the far side."""
-    return loop_scenario(front_yaw_drift_deg_per_m=0.3, detection_noise_m=0.03, gap_deg=150.0, n_trunks=40, seed=3)
+from slam.graph.synthetic import LIDAR_ONLY, loop_scenario, position_errors, run_scenario
 
 
 def _run(scenario, **kwargs) -> GraphBackend:

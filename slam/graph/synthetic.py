@@ -19,6 +19,8 @@ from slam.types import ImuSample, OdomSample
 from treeslam.geometry import invert_se3, quat_from_se3, se3
 
 GRAVITY = 9.81
+LIDAR_ONLY = {"use_imu": False, "use_wheel": False}
+"""``GraphConfig`` keywords for a graph of ICP and trunk factors only (the scenarios' IMU and wheels left out)."""
 
 
 @dataclass
