@@ -28,6 +28,10 @@ log = logging.getLogger(__name__)
 
 POSE_SCHEMA = "treeslam.pose/1"
 STATUS_SCHEMA = "treeslam.status/1"
+RESUME_GAP_WARN_S = 3.0
+"""A resumed pipeline whose first scan comes more than this many seconds after its checkpoint logs a warning: the
+front end bridges the lost inputs by constant velocity, and on the young loop a 6 s gap left the rest of the map
+1.3-1.6 m off (a 3 s gap: 4 cm; ``docs/service.md``, "Crash-safe state")."""
 
 
 def _pipeline_summary(stats: dict) -> dict:
@@ -127,6 +131,7 @@ class ServiceCore:
         self._last_stamp = 0.0
         self._scans_since_checkpoint = 0
         self._lock = threading.Lock()
+        self._resumed_at: float | None = None  # the checkpoint stamp (s) until the first scan after a restore
         self._background_jobs = hasattr(pipeline, "take_job_reports")  # a pipeline process: checkpoints and live trees run beside the scans
         self._checkpoint_pending = False
         self._live_trees_pending = False
@@ -160,6 +165,7 @@ class ServiceCore:
         if restored:
             self.id_offset = int(stored.meta.get("id_offset", 0))
             self._last_stamp = float(stored.meta.get("checkpoint_stamp", 0.0))
+            self._resumed_at = self._last_stamp
         else:
             # a fresh pipeline numbers trees from 0 again: shift its ids past every stored one
             self.id_offset = max_id + 1
@@ -198,6 +204,11 @@ class ServiceCore:
         return {"seq": self.store.seq, "id_offset": self.id_offset, "last_stamp": self._last_stamp, "pose_seq": self.pose_seq}
 
     def _on_scan(self, scan, result) -> None:
+        if self._resumed_at is not None:  # the first scan mapped after a restore: how much input the crash lost
+            gap = float(result.stamp) - self._resumed_at
+            log.log(logging.WARNING if gap > RESUME_GAP_WARN_S else logging.INFO,
+                    "first scan after the restore: %.1f s after the checkpoint (pose %s)", gap, result.status)
+            self._resumed_at = None
         self._last_stamp = float(result.stamp)
         self._scans_since_checkpoint += 1
         self.pose_seq += 1

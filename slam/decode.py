@@ -105,16 +105,17 @@ def scan_from_ros(msg) -> Scan:
     missing = [c for c in "xyz" if c not in names]
     if missing:
         raise DecodeError(f"PointCloud2 lacks the coordinate field(s) {', '.join(missing)} (fields: {', '.join(names) or 'none'})")
-    points = np.column_stack([cloud["x"], cloud["y"], cloud["z"]]).astype(np.float32)
+    points = np.column_stack([cloud["x"], cloud["y"], cloud["z"]]).astype(np.float32, copy=False)
     times = _per_point_times(cloud, stamp)
-    keep = np.isfinite(points).all(axis=1) & np.isfinite(times)
+    finite = np.isfinite(points)  # per column: ``.all(axis=1)`` over 3 columns and a 2-D boolean index cost ms per scan
+    keep = finite[:, 0] & finite[:, 1] & finite[:, 2] & np.isfinite(times)
     intensity = cloud["intensity"].astype(np.float32)[keep] if "intensity" in names else np.zeros(0, np.float32)
     ring_name = next((r for r in RING_FIELDS if r in names), None)
     ring = cloud[ring_name].astype(np.uint16)[keep] if ring_name else np.zeros(0, np.uint16)
     return Scan(
         stamp=stamp,
-        points=np.ascontiguousarray(points[keep]),
-        times=np.ascontiguousarray(times[keep]),
+        points=np.compress(keep, points, axis=0),
+        times=np.compress(keep, times),
         intensity=intensity,
         ring=ring,
         frame_id=str(msg.header.frame_id),

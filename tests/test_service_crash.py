@@ -155,6 +155,7 @@ def test_kill_9_then_restart_loses_no_published_tree(tmp_path, mode):
         service.send_signal(signal.SIGTERM)
         assert service.wait(timeout=60) == 0, log_path.read_text()[-3000:]
         assert "stopped after" in log_path.read_text()
+        assert "first scan after the restore" in log_path.read_text()  # the input lost in the crash is logged
         client.close()
     finally:
         stop.set()
