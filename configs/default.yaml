@@ -120,6 +120,7 @@ slam:
   num_threads: 1
   map_update_every: 1
   map_max_range: 30.0
+  map_revisit_s: 30.0
   graph:
     use_icp: true
     use_wheel: true

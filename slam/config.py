@@ -53,5 +53,9 @@ class SlamConfig(StrictModel):
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
     map_max_range: float = Field(30.0, gt=1, le=300)
     """Only points within this range of the lidar go into the output map (DBH needs near stems), metres."""
+    map_revisit_s: float = Field(30.0, gt=0, le=3600)
+    """Graph mode: a 16 cm block of the coverage map that no scan saw for this long starts a new pass when seen again,
+    and that pass keeps its own 2 cm sampling of it for the rebuild from the optimised poses (two passes per block at
+    most; a stem stays in view for tens of seconds at 1 m/s, a loop comes back minutes later), seconds."""
     graph: GraphConfig = GraphConfig()
     """The GTSAM back end (``mode: graph``), see ``slam/graph/config.py``."""

@@ -6,7 +6,9 @@ turned into a small_gicp GICP target every few scans. ``VoxelMap`` is the output
 ``voxel`` (2 cm = the paper's one point per 8 cm^3), kept in a hash of packed
 integer voxel keys, so its memory grows with the mapped area only. ``VoxelSet``
 is graph mode's coverage map: which 2 cm voxels are mapped (one bit each), so
-that each scan keeps only its new voxels for the rebuild from optimised poses.
+that each scan keeps only its new voxels for the rebuild from optimised poses;
+with ``revisit_s`` a 16 cm block unseen for that long is mapped afresh on its
+next pass (two passes per block at most), so a revisit keeps its own sampling.
 """
 
 from __future__ import annotations
@@ -182,14 +184,25 @@ class VoxelSet:
     insertion of the new block keys into the sorted index (a memmove of 16 bytes per block held).
     Memory: 64 bytes per touched block plus 24 bytes of key and id, 2-3 bytes per voxel on a 2 cm
     forest map (``VoxelMap``: 16).
+
+    Passes (``revisit_s``, seconds, else never): every block keeps the stamp of the last insert that touched it
+    and its pass count (9 bytes). A block no insert touched for more than ``revisit_s`` starts a new pass when it
+    is touched again: its bits are cleared, so that pass's voxels are all new again (one fancy-indexed store per
+    such block, no extra sort); a block seen ``max_passes`` times is closed (a later pass reports nothing new in
+    it). A block in view stays in its pass however long, so a stop adds nothing, and the voxels reported stay
+    bounded by ``max_passes`` times the area.
     """
 
-    def __init__(self, voxel: float) -> None:
+    def __init__(self, voxel: float, revisit_s: float | None = None, max_passes: int = 2) -> None:
         self.voxel = voxel
+        self.revisit_s = revisit_s
+        self.max_passes = int(max_passes)
         self._block_keys = np.zeros(0, np.int64)  # sorted
         self._block_ids = np.zeros(0, np.int64)  # the id (row of the bits) of each sorted key
         self._keys_by_id = np.zeros(4096, np.int64)  # the first _n_blocks are used
         self._bits = np.zeros(4096 * _BLOCK_BYTES, np.uint8)
+        self._seen_at = np.full(4096, -np.inf)  # per block id: stamp (s) of the last insert that touched it
+        self._passes = np.zeros(4096, np.uint8)  # per block id: passes begun (at most max_passes + 1)
         self._n_blocks = 0
         self._count = 0
 
@@ -222,6 +235,9 @@ class VoxelSet:
             self._bits = _grown(self._bits, (self._n_blocks + len(new)) * _BLOCK_BYTES)
             self._keys_by_id = _grown(self._keys_by_id, self._n_blocks + len(new))
             self._keys_by_id[ids] = new
+            self._seen_at = _grown(self._seen_at, self._n_blocks + len(new))
+            self._seen_at[ids] = -np.inf
+            self._passes = _grown(self._passes, self._n_blocks + len(new))
             # one linear insertion per scan (a memmove of 16 bytes per block held: 1.6 MB at 4.7 M voxels)
             self._block_keys = np.insert(self._block_keys, pos[~known], new)
             self._block_ids = np.insert(self._block_ids, pos[~known], ids)
@@ -229,12 +245,13 @@ class VoxelSet:
             rows[~known] = ids
         return rows
 
-    def insert(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mark the voxels of world points (N,3) as seen.
+    def insert(self, points_world: np.ndarray, stamp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Mark the voxels of world points (N,3) seen at ``stamp`` (s; needed with ``revisit_s``) as seen.
 
         Returns ``(first, fresh)``: ``first`` (M,) the index of the first point of each voxel of the batch,
         in input order (a voxel downsample of the batch), and ``fresh`` (M,) bool, True for the voxels the
-        set did not hold before: each new voxel is reported exactly once."""
+        set did not hold before: each new voxel is reported exactly once (once per pass of its block with
+        ``revisit_s``, on its first ``max_passes`` passes)."""
         if len(points_world) == 0:
             return np.zeros(0, np.int64), np.zeros(0, bool)
         keys = self._voxel_keys(np.asarray(points_world))
@@ -245,11 +262,16 @@ class VoxelSet:
         keys = keys[starts]
         block = keys >> _LOCAL_VOXEL_BITS
         new_block = np.r_[True, block[1:] != block[:-1]]
-        rows = self._block_rows(block[new_block])[np.cumsum(new_block) - 1]
+        block_of_voxel = np.cumsum(new_block) - 1
+        block_rows = self._block_rows(block[new_block])
+        closed = self._begin_passes(block_rows, stamp) if self.revisit_s is not None else None
+        rows = block_rows[block_of_voxel]
         local = keys & ((1 << _LOCAL_VOXEL_BITS) - 1)
         byte = rows * _BLOCK_BYTES + (local >> 3)
         bit = np.left_shift(1, local & 7).astype(np.uint8)
         fresh = (self._bits[byte] & bit) == 0
+        if closed is not None and closed.any():
+            fresh &= ~closed[block_of_voxel]
         if fresh.any():
             byte_f, bit_f = byte[fresh], bit[fresh]  # sorted by voxel key: voxels sharing a byte are neighbours
             group = np.flatnonzero(np.r_[True, byte_f[1:] != byte_f[:-1]])
@@ -262,8 +284,27 @@ class VoxelSet:
         first = np.flatnonzero(picked)
         return first, is_fresh[first]
 
+    def _begin_passes(self, block_rows: np.ndarray, stamp: float | None) -> np.ndarray:
+        """Per block of a batch (rows of unique blocks): start a new pass where no insert touched it for more than
+        ``revisit_s`` (clear its bits: its voxels are new again), mark all of them seen at ``stamp`` (s); returns
+        which are closed (bool, seen on more than ``max_passes`` passes: nothing in them is new)."""
+        if stamp is None:
+            raise ValueError("VoxelSet.insert needs the batch's stamp when revisit_s is set")
+        stale = float(stamp) - self._seen_at[block_rows] > self.revisit_s  # a block never seen: -inf, stale
+        self._seen_at[block_rows] = stamp
+        if stale.any():
+            begun = block_rows[stale]
+            passes = np.minimum(self._passes[begun] + 1, self.max_passes + 1).astype(np.uint8)
+            self._passes[begun] = passes
+            reopened = begun[(passes > 1) & (passes <= self.max_passes)]  # a new block's bits are zero already
+            if len(reopened):
+                blocks = self._bits.reshape(-1, _BLOCK_BYTES)  # a view: the buffer is a whole number of blocks
+                self._count -= int(np.bitwise_count(blocks[reopened]).sum(dtype=np.int64))
+                blocks[reopened] = 0
+        return self._passes[block_rows] > self.max_passes
+
     def points(self) -> np.ndarray:
-        """The centre of every voxel held, float32 (M,3) (the set keeps no points)."""
+        """The centre of every voxel held (in its block's current pass), float32 (M,3) (the set keeps no points)."""
         out = []
         step = 32768  # blocks per chunk: 16 MB of unpacked bits at a time
         for start in range(0, self._n_blocks, step):
@@ -280,20 +321,26 @@ class VoxelSet:
         return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
     def state(self) -> dict:
-        """Plain data to resume from (the block keys in id order and their bits; 64 bytes per block)."""
-        return {"voxel": self.voxel, "keys_by_id": self._keys_by_id[: self._n_blocks].copy(),
-                "bits": self._bits[: self._n_blocks * _BLOCK_BYTES].copy()}
+        """Plain data to resume from (the block keys in id order, their bits, last stamps and pass counts; 81 bytes per block)."""
+        n = self._n_blocks
+        return {"voxel": self.voxel, "keys_by_id": self._keys_by_id[:n].copy(), "bits": self._bits[: n * _BLOCK_BYTES].copy(),
+                "seen_at": self._seen_at[:n].copy(), "passes": self._passes[:n].copy()}
 
     @classmethod
-    def from_state(cls, state: dict) -> "VoxelSet":
-        """The set ``state()`` saved."""
-        out = cls(float(state["voxel"]))
+    def from_state(cls, state: dict, revisit_s: float | None = None, max_passes: int = 2) -> "VoxelSet":
+        """The set ``state()`` saved, with ``revisit_s`` and ``max_passes`` as in the constructor (a state saved
+        without stamps counts each block held as seen once, long ago)."""
+        out = cls(float(state["voxel"]), revisit_s, max_passes)
         keys = np.asarray(state["keys_by_id"], np.int64)
         out._n_blocks = len(keys)
         out._keys_by_id = _grown(out._keys_by_id, len(keys))
         out._keys_by_id[: len(keys)] = keys
         out._bits = _grown(out._bits, len(keys) * _BLOCK_BYTES)
         out._bits[: len(keys) * _BLOCK_BYTES] = state["bits"]
+        out._seen_at = _grown(out._seen_at, len(keys))
+        out._seen_at[: len(keys)] = state.get("seen_at", -np.inf)
+        out._passes = _grown(out._passes, len(keys))
+        out._passes[: len(keys)] = state.get("passes", 1)
         order = np.argsort(keys)
         out._block_keys, out._block_ids = keys[order], order.astype(np.int64)
         out._count = int(np.bitwise_count(out._bits).sum(dtype=np.int64))
@@ -304,7 +351,8 @@ class VoxelSet:
 
     @property
     def nbytes(self) -> int:
-        return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes)
+        return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes
+                   + self._seen_at.nbytes + self._passes.nbytes)
 
 
 class LocalMap:

@@ -112,3 +112,83 @@ def test_graph_mode_map_clouds_follow_the_area_not_the_time_standing_still():
     assert total < 6 * first, (first, total)  # one full copy per sweep would be 30x
     # saturating, not linear: the noise still finds a few new voxels, but the last second adds a fraction of the first
     assert kept[-1] - kept[-11] < 0.3 * (kept[9] - kept[0] + first), kept
+
+
+def _in_blocks_of(points: np.ndarray, reference: np.ndarray, voxel: float) -> np.ndarray:
+    """The points (N,3) that fall in a ``VoxelSet`` block (8 voxels a side) holding a reference point."""
+    block = lambda p: voxel_keys((np.floor(p / voxel).astype(np.int64) >> 3).astype(float), 1.0)  # noqa: E731
+    return points[np.isin(block(points), block(reference))]
+
+
+def test_voxel_set_maps_each_block_afresh_on_a_new_pass_and_two_passes_at_most():
+    """revisit_s = 30 s: a scene in view every second stays in its pass for 200 s (nothing new after the first insert),
+    a revisit after a 40 s gap is all new again (every voxel once), a third pass adds nothing; other points in the
+    blocks of a pass only add their own voxels; a checkpoint resumes the same passes; an old state loads as seen once."""
+    rng = np.random.default_rng(5)
+    scene = rng.uniform(0.0, 1.0, size=(4000, 3))
+    n_voxels = len(np.unique(voxel_keys(scene, 0.02)))
+    vs = VoxelSet(0.02, revisit_s=30.0)
+    kept, fresh = vs.insert(scene, 0.0)
+    assert fresh.all() and len(kept) == n_voxels == len(vs)
+    assert sum(int(vs.insert(scene, float(t))[1].sum()) for t in range(1, 201)) == 0
+    more = _in_blocks_of(rng.uniform(0.0, 1.0, size=(4000, 3)), scene, 0.02)  # the same blocks: only voxels not held yet
+    kept, fresh = vs.insert(more, 200.5)
+    np.testing.assert_array_equal(fresh, ~np.isin(voxel_keys(more[kept], 0.02), voxel_keys(scene, 0.02)))
+    held = len(vs)
+    again = VoxelSet.from_state(pickle.loads(pickle.dumps(vs.state())), revisit_s=30.0)
+    assert len(again) == held and not again.insert(scene, 201.0)[1].any()
+    kept, fresh = vs.insert(scene, 240.0)  # 39.5 s without a look: a second pass, its own full sampling
+    assert fresh.all() and len(kept) == n_voxels == len(vs) < held  # the blocks hold this pass's voxels only
+    assert not vs.insert(scene, 241.0)[1].any()
+    assert not vs.insert(more, 300.0)[1].any()  # a third pass: the blocks are closed
+    other = scene + 5.0  # never seen: new at any time
+    assert vs.insert(other, 301.0)[1].all() and not vs.insert(other, 302.0)[1].any()
+    old = VoxelSet(0.02)  # a checkpoint of a set without passes: each block seen once, long ago
+    old.insert(scene)
+    state = {k: v for k, v in old.state().items() if k not in ("seen_at", "passes")}
+    resumed = VoxelSet.from_state(state, revisit_s=30.0)
+    assert resumed.insert(scene, 10.0)[1].all() and not resumed.insert(scene, 50.0)[1].any()
+
+
+def test_graph_map_keeps_both_passes_of_a_stem_after_the_pose_correction():
+    """Two passes over a 15 cm stem 120 s apart; the front end is 1 cm off on the second (its voxels mostly the first
+    pass's). The map rebuilt with the true poses holds every voxel of both passes, all on the true stem surface; 60 s
+    standing still adds nothing, and a third pass adds nothing (two passes per block at most)."""
+    from slam.pipeline import Pipeline
+    from treeslam.config import load_config
+    from treeslam.geometry import transform_points
+
+    rng = np.random.default_rng(7)
+
+    def stem(n):  # points on a vertical cylinder of radius 0.15 m at the world origin
+        a, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.5, 2.0, n)
+        return np.c_[0.15 * np.cos(a), 0.15 * np.sin(a), z]
+
+    def pose(x, y):
+        T = np.eye(4)
+        T[:2, 3] = x, y
+        return T
+
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "graph", "map_revisit_s": 30.0}}))
+    true_pose = pose(-5.0, 0.0)
+    to_base = np.linalg.inv(true_pose)
+    passes = [(0.0, pose(-5.0, 0.0), stem(8000)), (120.0, pose(-5.0, 0.01), stem(8000))]  # (stamp, front-end pose, world points)
+    for stamp, front, world in passes:
+        pipeline._map_scan(stamp, front, transform_points(to_base, world).astype(np.float32))
+    placed = [transform_points(front, transform_points(to_base, world).astype(np.float32).astype(np.float64))
+              for _, front, world in passes]  # as the map stage places the float32 base-frame sweep
+    voxels = [len(np.unique(voxel_keys(p, 0.02))) for p in placed]
+    shared = np.isin(np.unique(voxel_keys(placed[1], 0.02)), voxel_keys(placed[0], 0.02)).mean()
+    assert shared > 0.5  # one coverage map for the whole drive would drop more than half of the second pass
+    assert [len(c) for _, c in pipeline._clouds] == voxels  # each pass keeps one point per voxel of its own
+    rebuilt = pipeline.map_points({0.0: true_pose, 120.0: true_pose})
+    np.testing.assert_allclose(np.linalg.norm(rebuilt[:, :2], axis=1), 0.15, atol=1e-4)  # on the true surface
+    assert len(rebuilt) == sum(voxels)
+    sweep = transform_points(to_base, passes[1][2]).astype(np.float32)
+    for t in np.arange(120.5, 181.0, 0.5):  # 60 s standing still (> revisit_s): the same sweep adds nothing
+        pipeline._map_scan(float(t), passes[1][1], sweep)
+    third = transform_points(to_base, stem(8000)).astype(np.float32)  # a third pass: new voxels in the same blocks
+    third_placed = transform_points(passes[1][1], third.astype(np.float64))
+    third = third[np.isin(voxel_keys(third_placed, 0.02), voxel_keys(_in_blocks_of(third_placed, placed[1], 0.02), 0.02))]
+    pipeline._map_scan(300.0, passes[1][1], third)
+    assert len(pipeline._clouds) == 2 and sum(len(c) for _, c in pipeline._clouds) == sum(voxels)
