@@ -7,7 +7,11 @@ without IMU the rotation rate comes from the odometry twist, without odometry
 the body velocity comes from the constant-velocity model (the last scan-to-scan
 motion the front end estimated), and without both the whole motion is
 constant velocity. The result serves twice: the ICP initial guess between two
-scans, and the per-point motion inside one sweep for deskewing.
+scans, and the per-point motion inside one sweep for deskewing. Across a gap in
+the inputs (a service restart after a crash, a stalled driver), where no rate
+covers the interval, the guess between two scans is the wheel odometry's own
+pose change instead (``scan_motion``): constant velocity over seconds leaves the
+scan metres off, where ICP no longer converges.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam.types import ImuSample, OdomSample
+from treeslam.geometry import invert_se3, se3_from_quat
 
 #: Integration step (s) when no sensor stamps fall inside an interval.
 MIN_STEP_S = 0.005
@@ -80,11 +85,16 @@ class MotionPrior:
         self.cv_angular = np.zeros(3)
         """Constant-velocity model: body angular velocity (rad/s)."""
         self.last_sources = ("cv", "cv")
+        self.odom_pose: tuple[float, np.ndarray] | None = None
+        """The newest odometry pose: (stamp s, base in the odometry frame (4,4))."""
+        self.odom_pose_at_last_scan: tuple[float, np.ndarray] | None = None
+        """``odom_pose`` as it was at the last ``scan_motion`` call (the previous scan)."""
 
     def state(self) -> dict:
-        """Plain data (lists and arrays) to resume from: the buffered rates and the constant-velocity model."""
+        """Plain data (lists and arrays) to resume from: the buffered rates, the constant-velocity model, the odometry poses."""
         series = {name: (list(getattr(self, name).t), [v.copy() for v in getattr(self, name).v]) for name in ("gyro", "odom_velocity", "odom_rate")}
-        return {"series": series, "cv_linear": self.cv_linear.copy(), "cv_angular": self.cv_angular.copy()}
+        return {"series": series, "cv_linear": self.cv_linear.copy(), "cv_angular": self.cv_angular.copy(),
+                "odom_pose": self.odom_pose, "odom_pose_at_last_scan": self.odom_pose_at_last_scan}
 
     def restore(self, state: dict) -> None:
         for name, (t, v) in state["series"].items():
@@ -93,6 +103,8 @@ class MotionPrior:
             series.v.extend(v)
             setattr(self, name, series)
         self.cv_linear, self.cv_angular = np.asarray(state["cv_linear"]), np.asarray(state["cv_angular"])
+        self.odom_pose = state.get("odom_pose")  # checkpoints written before 15 Dec have none
+        self.odom_pose_at_last_scan = state.get("odom_pose_at_last_scan")
 
     def add_imu(self, sample: ImuSample) -> None:
         self.gyro.add(sample.stamp, self.R_base_imu @ sample.angular_velocity)
@@ -100,6 +112,8 @@ class MotionPrior:
     def add_odom(self, sample: OdomSample) -> None:
         self.odom_velocity.add(sample.stamp, sample.linear_velocity)
         self.odom_rate.add(sample.stamp, sample.angular_velocity)
+        if self.odom_pose is None or sample.stamp > self.odom_pose[0]:
+            self.odom_pose = (float(sample.stamp), se3_from_quat(sample.position, sample.orientation_xyzw))
 
     def set_constant_velocity(self, T_prev_curr: np.ndarray, dt: float) -> None:
         """Update the constant-velocity model from the motion between two consecutive scans."""
@@ -150,8 +164,6 @@ class MotionPrior:
             poses[k + 1, :3, :3] = R
             poses[k + 1, :3, 3] = p
         if t1 < t0:  # integrated forward from t1: re-express relative to t0 (the grid's end)
-            from treeslam.geometry import invert_se3
-
             poses = invert_se3(poses[-1]) @ poses
         return grid, poses
 
@@ -162,12 +174,25 @@ class MotionPrior:
         grid, poses = self.integrate(t0, t1)
         return poses[-1] if t1 > t0 else poses[0]
 
+    def scan_motion(self, t_prev: float, t: float) -> np.ndarray:
+        """``T_prev_curr``, the ICP initial guess from the scan at ``t_prev`` to the scan at ``t`` (s).
+
+        The integrated rates (``relative_motion``) where they cover the interval; across a gap in every
+        rate (``last_sources`` then reads ``("odom_pose", "odom_pose")``) the change of the odometry pose
+        between the previous scan and now, when odometry arrived on both sides of the gap (its stamps
+        are within one odometry period of the scans': centimetres at walking speed, which ICP corrects).
+        """
+        before, self.odom_pose_at_last_scan = self.odom_pose_at_last_scan, self.odom_pose
+        covered = any(s.covers(t_prev, t, self.max_gap) for s in (self.gyro, self.odom_velocity, self.odom_rate))
+        if covered or before is None or self.odom_pose is None or self.odom_pose[0] - before[0] <= self.max_gap:
+            return self.relative_motion(t_prev, t)
+        self.last_sources = ("odom_pose", "odom_pose")
+        return invert_se3(before[1]) @ self.odom_pose[1]
+
     def relative_poses(self, t_ref: float, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pose grid covering ``times`` (absolute s), expressed in the base frame at ``t_ref``."""
         lo = min(float(times.min()), t_ref)
         hi = max(float(times.max()), t_ref)
         grid, poses = self.integrate(lo, hi, extra=t_ref)
-        from treeslam.geometry import invert_se3
-
         T_ref = poses[int(np.searchsorted(grid, t_ref))]
         return grid, invert_se3(T_ref) @ poses

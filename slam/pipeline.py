@@ -89,6 +89,9 @@ class PipelineState:
 
 
 STATE_VERSION = 1
+ODOMETRY_SLIP_FRACTION = 0.1
+"""Across an input gap the ICP guess is the wheel odometry's pose change; skid-steer slip (on slopes, in mud) can
+leave it this fraction of the distance driven off, so registration may move the guess that much more (m per m)."""
 
 
 class Pipeline:
@@ -108,8 +111,10 @@ class Pipeline:
         self.map = self._empty_map()
         self._clouds: list[tuple[float, np.ndarray]] = []
         """Graph mode: per-scan map clouds (base frame) to rebuild the map from the optimised poses. Each keeps only
-        the points whose voxel ``self.map`` (placed with the poses known then) did not hold yet, so their total
-        follows the mapped area, not the drive time: a revisit or a stop adds next to nothing."""
+        the points whose voxel ``self.map`` (placed with the poses known then) did not hold in the current pass of its
+        16 cm block (a pass ends when no scan saw the block for ``map_revisit_s``; two per block at most), so each
+        pass over a stem keeps its own sampling, a stop adds next to nothing and their total follows the mapped area
+        (twice at most), not the drive time."""
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -186,12 +191,17 @@ class Pipeline:
             return self._skip(stamp, "empty_scan" if len(points) == 0 else "too_few_points")
         points, times, ranges = points[keep], times[keep], ranges[keep]
 
+        max_jump_m = None  # the config's, unless an input gap makes the guess looser
         if self._T_prev is None:
             T_prev_curr = np.eye(4)
             T_pred = self._initial_pose(stamp)
         else:
-            T_prev_curr = self.motion.relative_motion(self._t_prev, stamp)
+            T_prev_curr = self.motion.scan_motion(self._t_prev, stamp)
             T_pred = self._T_prev @ T_prev_curr
+            if self.motion.last_sources[0] == "odom_pose":  # across an input gap: the odometry's pose change
+                self.counters["input_gaps_bridged_by_odometry"] += 1
+                # wheel slip grows with the distance driven blind: ICP may correct the guess by that much more
+                max_jump_m = slam.max_jump_translation + ODOMETRY_SLIP_FRACTION * float(np.linalg.norm(T_prev_curr[:3, 3]))
         clock = time.perf_counter()
         if slam.deskew:
             cloud_base = deskew_scan(points, times, stamp, self.motion, self.extrinsics.T_base_lidar)
@@ -205,7 +215,7 @@ class Pipeline:
         if self.local_map.inserted == 0:
             T = T_pred
         else:
-            reg = register_scan(self.local_map, source, T_pred, slam, slam.num_threads)
+            reg = register_scan(self.local_map, source, T_pred, slam, slam.num_threads, max_jump_m)
             T, information = reg.T_world_base, reg.information
             if not reg.converged:
                 self.counters["registration_max_iterations"] += 1
@@ -228,14 +238,7 @@ class Pipeline:
             self.local_map.insert(transform_points(T, source_points), T[:3, 3])
             clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
-                near = cloud_base[ranges <= slam.map_max_range]
-                if self._keep_clouds:  # one pass: the scan's 2 cm voxels (in the map frame) and which of them are new
-                    first, fresh = self.map.insert(transform_points(T, near.astype(np.float64)))
-                    detection_cloud = near[first]
-                    if fresh.any():
-                        self._clouds.append((stamp, detection_cloud[fresh]))
-                else:
-                    self.map.insert(transform_points(T, near.astype(np.float64)))
+                detection_cloud = self._map_scan(stamp, T, cloud_base[ranges <= slam.map_max_range])
                 clock = self._lap("map", clock)
         if self._T_prev is not None:
             self.motion.set_constant_velocity(invert_se3(self._T_prev) @ T, stamp - self._t_prev)
@@ -253,10 +256,27 @@ class Pipeline:
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
 
+    def _map_scan(self, stamp: float, T: np.ndarray, near: np.ndarray) -> np.ndarray | None:
+        """The map stage of a registered scan: base-frame points (N,3) within ``map_max_range``, placed with the front
+        end's pose ``T``. icp mode: into the output map. Graph mode: one pass over the coverage map gives the scan's
+        2 cm voxels and which of them are new to their block's pass; the new ones go into ``_clouds`` for the rebuild.
+        Returns graph mode's detection cloud (the scan's voxels, base frame), else None."""
+        placed = transform_points(T, near.astype(np.float64))
+        if not self._keep_clouds:
+            self.map.insert(placed)
+            return None
+        first, fresh = self.map.insert(placed, stamp)
+        detection_cloud = near[first]
+        if fresh.any():
+            self._clouds.append((stamp, detection_cloud[fresh]))
+        return detection_cloud
+
     def _empty_map(self) -> VoxelMap | VoxelSet:
         """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map (a ``VoxelSet``,
-        no points) that decides which points of a scan are new (placed with the front end's poses)."""
-        return VoxelSet(self.config.slam.map_voxel) if self._keep_clouds else VoxelMap(self.config.slam.map_voxel)
+        no points) that decides which points of a scan are new (placed with the front end's poses): a 16 cm block
+        unseen for ``map_revisit_s`` is mapped afresh on its next pass, two passes per block at most."""
+        slam = self.config.slam
+        return VoxelSet(slam.map_voxel, revisit_s=slam.map_revisit_s) if self._keep_clouds else VoxelMap(slam.map_voxel)
 
     def _lap(self, stage: str, since: float) -> float:
         now = time.perf_counter()
@@ -306,7 +326,7 @@ class Pipeline:
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
         if isinstance(state.map_points, dict):  # graph mode: the coverage map's own state
-            self.map = VoxelSet.from_state(state.map_points)
+            self.map = VoxelSet.from_state(state.map_points, revisit_s=self.config.slam.map_revisit_s)
         else:
             self.map = self._empty_map()
             self.map.insert(state.map_points)
@@ -334,9 +354,10 @@ class Pipeline:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
         (``poses_by_stamp``, else its current trajectory).
 
-        The graph-mode clouds already hold about one point per ``map_voxel`` (each kept only its new voxels), so
-        the rebuild moves them and joins them without a second thinning: re-voxelising a one-point-per-voxel set
-        after a sub-voxel pose correction would merge about a fifth of its points."""
+        The graph-mode clouds already hold about one point per ``map_voxel`` per pass (each kept only the voxels new
+        to its block's pass), so the rebuild moves them with their own poses and joins them without a second
+        thinning: every pass keeps its own sampling of a stem, and re-voxelising a one-point-per-voxel set after a
+        sub-voxel pose correction would merge about a fifth of its points."""
         if not self._keep_clouds:
             return self.map.points()
         if poses_by_stamp is None:  # the back end's current poses

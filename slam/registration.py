@@ -50,13 +50,15 @@ def rotation_angle(T: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig, num_threads: int = 1) -> Registration:
+def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig, num_threads: int = 1,
+                  max_jump_m: float | None = None) -> Registration:
     """Register a preprocessed scan (base frame) against the local map starting from the prediction.
 
     Rejections fall back to the prediction: too little overlap with the local map at the predicted pose
     (checked before ICP), fewer inliers than ``min_inlier_fraction``, non-finite results,
     a pose farther from the prediction than ``max_jump_*`` allows, or a Hessian whose condition number
     exceeds ``max_condition_number`` (a corridor, a wall: a direction ICP cannot observe).
+    ``max_jump_m`` overrides ``max_jump_translation`` (metres) for a prediction known to be looser.
     """
     import small_gicp
 
@@ -88,7 +90,8 @@ def register_scan(local_map, source, T_predicted: np.ndarray, config: SlamConfig
         reason = "too_few_inliers"
     else:
         delta = invert_se3(T_predicted) @ T
-        if np.linalg.norm(delta[:3, 3]) > config.max_jump_translation or np.degrees(rotation_angle(delta)) > config.max_jump_rotation_deg:
+        max_jump = config.max_jump_translation if max_jump_m is None else max_jump_m
+        if np.linalg.norm(delta[:3, 3]) > max_jump or np.degrees(rotation_angle(delta)) > config.max_jump_rotation_deg:
             reason = "jump"
         else:
             eig = np.linalg.eigvalsh(H)
