@@ -18,9 +18,16 @@ alignment), DBH RMSE / bias / fail rate (``dbh.evaluate``), and stem doubling
 between its breast-height axes fitted (``dbh.estimate.estimate_trees``, the map
 DBH's settings, boxes and ground) on the first-pass cloud and on the last-pass
 cloud (the first and last 15 % of the scans, each scan's whole detection cloud
-thinned to the map voxel). ``doubling_detector_*`` is the earlier measure: the
-detector's rough centres (``dbh.segment.detect_trunks``) on the first-pass and
-last-pass maps of the voxels new to the map.
+thinned to the map voxel). Each pass sees a stem from its own side, so that measure
+holds each fit's one-sided bias too; ``doubling_poses_*`` isolates what the poses
+did: per tree, the first-minus-last axis vector fitted on the passes placed with
+the variant's poses minus the same vector fitted on the same points placed with
+the true poses (same boxes and ground; 0 for the truth poses by construction);
+``doubling_shift_*`` is its fit-free form: the mean displacement between the two
+placements of the same slice points, first pass minus last.
+``doubling_detector_*`` is the earlier measure: the detector's rough centres
+(``dbh.segment.detect_trunks``) on the first-pass and last-pass maps of the voxels
+new to the map.
 
 The recording keeps each frame's ``detection_cloud_base`` (the scan's 2 cm
 voxels within 16 m), as the pipeline hands it to the back end. Recordings made
@@ -228,42 +235,78 @@ def placed_clouds(clouds, poses_by_stamp, T_base_lidar):
 
 def thinned(points, views, voxel):
     """The first point of every ``voxel`` (m) and its viewpoint, as the map keeps them."""
-    from slam.localmap import voxel_keys
-
     if not len(points):
         return points, views
-    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
-    first.sort()
+    first = first_of_voxels(points, voxel)
     return points[first], views[first]
 
 
-def fitted_doubling(pass_clouds, ground, boxes, truth_xy, config, use_viewpoints=False):
-    """Stem doubling as the issue defines it: per true tree with a map box and an ``ok`` fit on both passes, the
-    distance (m) between the breast-height axes fitted on the first-pass and on the last-pass cloud.
+def first_of_voxels(points, voxel):
+    """Indices (sorted) of the first of ``points (N,3)`` in every ``voxel`` (m)."""
+    from slam.localmap import voxel_keys
 
-    ``pass_clouds`` two (points, viewpoints) pairs, each already placed in the map frame; the fits are the map DBH's
-    (``dbh.estimate.estimate_trees`` with ``config.dbh``, the map's ``ground`` and ``boxes``). Returns the distances
-    and the truth index of each.
+    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
+    first.sort()
+    return first
+
+
+def pass_axes(pass_clouds, ground, boxes, config, use_viewpoints=False):
+    """Per pass cloud, ``{tree_id: (2,) m}``: the breast-height axes of the ``ok`` fits on it; None when a pass has
+    fewer than 1000 points.
+
+    ``pass_clouds`` (points, viewpoints) pairs placed in the map frame; the fits are the map DBH's
+    (``dbh.estimate.estimate_trees`` with ``config.dbh``, the map's ``ground`` and ``boxes``).
     """
     from dbh.estimate import estimate_trees
-    from dbh.evaluate import match_trees
 
-    if not boxes:
-        return np.zeros(0), np.zeros(0, np.int64)
     fits = []
     for points, views in pass_clouds:
         if len(points) < 1000:
-            return np.zeros(0), np.zeros(0, np.int64)
+            return None
         found = estimate_trees(points, boxes, ground, config.dbh, viewpoints=views if use_viewpoints else None)
-        fits.append({e.tree_id: (e.x, e.y) for e in found if e.status == "ok"})
+        fits.append({e.tree_id: np.array([e.x, e.y]) for e in found if e.status == "ok"})
+    return fits
+
+
+def _per_true_tree(boxes, truth_xy, fits, measure):
+    """``measure(tree_id)`` (m) for every box matched to a true tree whose id every pass of every ``fits`` holds:
+    the values and the truth index of each."""
+    from dbh.evaluate import match_trees
+
+    if not boxes or any(f is None for f in fits):
+        return np.zeros(0), np.zeros(0, np.int64)
     t_idx, b_idx = match_trees(np.array([b.center_xy for b in boxes]), np.asarray(truth_xy, float).reshape(-1, 2))
     out, which = [], []
     for t, b in zip(t_idx, b_idx):
         tree_id = boxes[b].tree_id
-        if tree_id in fits[0] and tree_id in fits[1]:
-            out.append(np.hypot(*np.subtract(fits[0][tree_id], fits[1][tree_id])))
+        if all(tree_id in one for f in fits for one in f):
+            out.append(measure(tree_id))
             which.append(t)
-    return np.asarray(out), np.asarray(which, np.int64)
+    return np.asarray(out, float), np.asarray(which, np.int64)
+
+
+def fitted_doubling(pass_clouds, ground, boxes, truth_xy, config, use_viewpoints=False):
+    """Stem doubling as the issue defines it: per true tree with a map box and an ``ok`` fit on both passes, the
+    distance (m) between the breast-height axes fitted on the first-pass and on the last-pass cloud
+    (``pass_axes``). Returns the distances and the truth index of each."""
+    fits = pass_axes(pass_clouds, ground, boxes, config, use_viewpoints) if boxes else None
+    return _per_true_tree(boxes, truth_xy, [fits],
+                          lambda i: float(np.linalg.norm(fits[0][i] - fits[1][i])))
+
+
+def pose_doubling(pass_clouds, truth_pass_clouds, ground, boxes, truth_xy, config):
+    """Stem doubling the poses cause: per true tree, |(first - last) - (first - last)_true| (m), the axes'
+    first-pass-minus-last-pass vector fitted on ``pass_clouds`` (the variant's poses) minus the same vector fitted on
+    ``truth_pass_clouds`` (the same scans placed with the true poses), in the same boxes over the same ground.
+
+    Each pass sees a stem from its own side, and its fit carries that side's bias (``fitted_doubling`` cannot tell it
+    from a misalignment); on the same points and boxes that bias is the same under both poses and cancels, leaving
+    the shift between the passes that the poses made. Returns the distances and the truth index of each.
+    """
+    fits = pass_axes(pass_clouds, ground, boxes, config) if boxes else None
+    ref = pass_axes(truth_pass_clouds, ground, boxes, config) if fits else None
+    return _per_true_tree(boxes, truth_xy, [fits, ref],
+                          lambda i: float(np.linalg.norm((fits[0][i] - fits[1][i]) - (ref[0][i] - ref[1][i]))))
 
 
 def pass_clouds_of(detection_clouds, stamps, poses, voxel, T_base_lidar, pass_fraction=PASS_FRACTION, shift_last=None):
@@ -278,6 +321,47 @@ def pass_clouds_of(detection_clouds, stamps, poses, voxel, T_base_lidar, pass_fr
     if shift_last is not None:
         out[1] = (out[1][0] + np.asarray(shift_last, np.float32), out[1][1] + np.asarray(shift_last, np.float32))
     return out
+
+
+SHIFT_MIN_POINTS = 100
+"""Fewest breast-height slice points of a tree on each pass for the fit-free doubling (``shift_doubling``)."""
+
+
+def shift_doubling(pass_clouds, truth_pass_clouds, ground, boxes, truth_xy, config):
+    """Fit-free stem doubling of the poses: per true tree, |mean shift on the first pass - mean shift on the last| (m),
+    a point's shift being its place under the variant's poses minus under the true ones (``paired_pass_clouds``: the
+    same points), over the points of the tree's breast-height slice (the map DBH's box, ground and slice, cut from
+    the truth placement; at least ``SHIFT_MIN_POINTS``). What ``pose_doubling`` measures, without the fits' noise.
+    Returns the distances and the truth index of each."""
+    from dbh.estimate import select_slices
+
+    shifts = []
+    for (placed, _), (reference, _) in zip(pass_clouds, truth_pass_clouds):
+        # select_slices carries a per-point array along with the slice points (its viewpoints): the variant's places
+        cut = select_slices(reference, boxes, ground, config.dbh, viewpoints=placed) if boxes and len(reference) else None
+        if cut is None or not len(cut.points):
+            return np.zeros(0), np.zeros(0, np.int64)
+        count = np.bincount(cut.tree_index, minlength=len(boxes))
+        moved = cut.viewpoints[:, :2] - cut.points[:, :2]
+        summed = np.column_stack([np.bincount(cut.tree_index, moved[:, k], len(boxes)) for k in (0, 1)])
+        mean = summed / np.maximum(count, 1)[:, None]
+        shifts.append({boxes[t].tree_id: mean[t] for t in np.flatnonzero(count >= SHIFT_MIN_POINTS)})
+    return _per_true_tree(boxes, truth_xy, [shifts], lambda i: float(np.linalg.norm(shifts[0][i] - shifts[1][i])))
+
+
+def paired_pass_clouds(detection_clouds, stamps, poses, truth_poses, voxel, T_base_lidar, pass_fraction=PASS_FRACTION):
+    """The first-pass and last-pass clouds placed with ``poses`` and with ``truth_poses`` (both (N,4,4) at
+    ``stamps``), holding the same points: the scans' detection clouds thinned to the first point of every ``voxel``
+    (m) as placed by the true poses. Returns (the variant's two (points, viewpoints) pairs, the truth's two)."""
+    by_stamp, by_truth = dict(zip(stamps.tolist(), poses)), dict(zip(stamps.tolist(), truth_poses))
+    variant, truth = [], []
+    for chosen in pass_stamps(stamps, pass_fraction):
+        clouds = [(s, detection_clouds.get(s)) for s in chosen.tolist()]
+        placed, reference = placed_clouds(clouds, by_stamp, T_base_lidar), placed_clouds(clouds, by_truth, T_base_lidar)
+        keep = first_of_voxels(reference[0], voxel)
+        variant.append((placed[0][keep], placed[1][keep]))
+        truth.append((reference[0][keep], reference[1][keep]))
+    return variant, truth
 
 
 def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False):
@@ -304,23 +388,31 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     evaluation = scored(None)
     passes = pass_clouds_of(detection_clouds, stamps, aligned, config.slam.map_voxel, T_base_lidar)
     doubling, doubled = fitted_doubling(passes, ground, boxes, truth_xy, config)
+    # the doubling the poses make: the same scans' points under these poses and under the true ones
+    pose_passes, truth_passes = paired_pass_clouds(detection_clouds, stamps, aligned, truth_poses, config.slam.map_voxel,
+                                                   T_base_lidar)
+    by_poses, by_poses_trees = pose_doubling(pose_passes, truth_passes, ground, boxes, truth_xy, config)
+    by_shift, by_shift_trees = shift_doubling(pose_passes, truth_passes, ground, boxes, truth_xy, config)
     detector = detector_doubling(pipeline, stamps, aligned, truth_xy, config)
     row = {"variant": name, "ape_rmse_m": round(ape["ape_rmse"], 4), "ape_max_m": round(ape["ape_max"], 4)}
     row.update(evaluation.summary())
     if use_viewpoints:  # the same map's DBH with each point's lidar position given to the fits
         with_views = scored(views).summary()
         row.update({f"viewpoints_{k}": with_views[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
-    for key, values in (("doubling", doubling), ("doubling_detector", detector)):
+    for key, values in (("doubling", doubling), ("doubling_poses", by_poses), ("doubling_shift", by_shift),
+                        ("doubling_detector", detector)):
         row[f"{key}_n"] = int(len(values))
         row[f"{key}_median_cm"] = round(100 * float(np.median(values)), 2) if len(values) else None
         row[f"{key}_p95_cm"] = round(100 * float(np.percentile(values, 95)), 2) if len(values) else None
-    # per tree (truth index): DBH error and offset (cm), fitted doubling (cm), for the diagnosis of where errors come from
+    # per tree (truth index): DBH error and offset (cm), the doublings (cm), for the diagnosis of where errors come from
     pairs = evaluation.pairs
     row["per_tree"] = {int(t): {"error_cm": round(100 * float(e), 3), "offset_cm": round(100 * float(o), 2),
                                 "min_distance_m": round(float(d), 2)}
                        for t, e, o, d in zip(pairs["truth_index"], pairs["error_m"], pairs["offset_m"], pairs["min_distance_m"])}
-    for t, d in zip(doubled.tolist(), doubling.tolist()):
-        row["per_tree"].setdefault(int(t), {})["doubling_cm"] = round(100 * d, 2)
+    for key, trees, values in (("doubling_cm", doubled, doubling), ("doubling_poses_cm", by_poses_trees, by_poses),
+                               ("doubling_shift_cm", by_shift_trees, by_shift)):
+        for t, d in zip(trees.tolist(), values.tolist()):
+            row["per_tree"].setdefault(int(t), {})[key] = round(100 * d, 2)
     return row
 
 
@@ -383,6 +475,7 @@ def main() -> None:
             json.dump(rows, fh, indent=1)
     print()
     header = ["site", "variant", "ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm",
+              "doubling_poses_median_cm", "doubling_poses_p95_cm", "doubling_shift_median_cm", "doubling_shift_p95_cm",
               "doubling_detector_median_cm", "doubling_detector_p95_cm", "loop_closures", "landmarks"]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
