@@ -10,6 +10,7 @@ slam:
     use_imu: true
     use_landmarks: true
     use_loop_closure: true
+    frames_from_imu: true
     icp_information_scale: 0.1
     icp_factor: between
     icp_drift_sigma_m_per_sqrt_m: 0.005

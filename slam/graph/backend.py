@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from slam.frame import Frame, FrameResult
 from slam.graph.config import GraphConfig
 from slam.graph.factors import between_pose_factor, landmark_merge_factor, scaled_between_factor, trunk_factor
-from slam.graph.imu import ImuBuffer, imu_factor, predict
+from slam.graph.imu import ImuBuffer, bridge_poses, imu_factor, predict
 from slam.graph.landmarks import Landmark, LandmarkMap, Observation, TrunkDetection, TrunkDetector
 from slam.graph.loop import match_constellation
 from slam.graph.checkpoint import GraphState, InputLog, graph_state, restore_graph
@@ -147,6 +147,11 @@ class GraphBackend:
         self._frame_stamps: list[float] = []
         self._frame_kf: list[int] = []
         self._frame_rel: list[np.ndarray] = []
+        self._kf_frame: list[int] = []  # the index of each keyframe's own frame
+        # frames between two keyframes placed from the IMU (``frames_from_imu``): frame index -> (dR 3x3, dp 3) from its
+        # keyframe, and per keyframe the preintegration to the next one (dR 3x3, dp 3, dt s)
+        self._bridged: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._bridges: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self._recent: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=graph_config.landmark.submap_frames)
         self.skipped: Counter = Counter()
         self.counters: Counter = Counter()
@@ -191,6 +196,7 @@ class GraphBackend:
         is_keyframe = self._is_keyframe(stamp, T_front)
         if is_keyframe:
             trees_changed = self._add_keyframe(frame, T_front, stamp)
+            self._kf_frame.append(len(self._frame_stamps))
         k = len(self._kf_stamps) - 1
         self._frame_stamps.append(stamp)
         self._frame_kf.append(k)
@@ -248,11 +254,13 @@ class GraphBackend:
         values = gtsam.Values()
         use_imu = cfg.use_imu and not self._imu_disabled_reason
         if k == 0:
-            guess = self._gravity_aligned(T_front, stamp) if cfg.use_imu else T_front
+            # the map's z is the accelerometer's up whenever there are samples, IMU factors or not: the trunk factor
+            # takes the map's (x, y) plane for the level one the stems were detected in (with the front end's tilted
+            # odometry frame as the map, the young loop without IMU factors came out 89 cm off, scale 0.961)
+            guess = self._gravity_aligned(T_front, stamp)
             self._x0_initial = guess
             if cfg.use_landmarks and cfg.landmark.detect_in_level_frame:
-                level = guess if cfg.use_imu else self._gravity_aligned(T_front, stamp)
-                self._front_to_level = level @ invert_se3(T_front)
+                self._front_to_level = guess @ invert_se3(T_front)
             sigmas = np.r_[0.1, 0.1, 1e-3, 1e-3, 1e-3, 1e-3] if cfg.use_imu else np.full(6, 1e-3)
             graph.add(gtsam.PriorFactorPose3(X(0), pose3_from_matrix(guess), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
             values.insert(X(0), pose3_from_matrix(guess))
@@ -354,7 +362,9 @@ class GraphBackend:
                 self.imu.integrate(t0, stamp, bias_prev)
                 self._skip("imu", self._imu_disabled_reason)
             else:
-                pre = self.imu.integrate(t0, stamp, bias_prev)
+                # the frames since keyframe prev: their partial preintegrations place them between the keyframes
+                between = list(range(self._kf_frame[prev] + 1, len(self._frame_stamps))) if cfg.frames_from_imu else []
+                pre = self.imu.integrate(t0, stamp, bias_prev, [self._frame_stamps[i] for i in between])
                 if pre.measurements is None:
                     self._skip("imu", pre.reason)
                 else:
@@ -365,6 +375,11 @@ class GraphBackend:
                         velocity_guess = v_pred
                         constrained += 1
                         added = True
+                        if between and len(pre.partial) == len(between):
+                            self._bridges[prev] = (pre.measurements.deltaRij().matrix(),
+                                                   np.asarray(pre.measurements.deltaPij(), float), dt)
+                            self._bridged.update(zip(between, pre.partial))
+                            self.counters["frames_from_imu"] += len(between)
                     else:
                         self._skip("imu", "inconsistent_with_lidar_and_wheels")
             if added:
@@ -400,6 +415,12 @@ class GraphBackend:
             return T_front
         T_base_imu = self.imu.params.getBodyPSensor().matrix()
         up_base = T_base_imu[:3, :3] @ force
+        rate = self.imu.mean_angular_rate(stamp - 0.5, stamp)
+        if rate is not None and self.odom.last is not None:
+            # less the centripetal acceleration of a turning vehicle (omega x v, base frame): 0.1 m/s^2, a 10 mrad
+            # tilt, at 1 m/s on a 10 m circle, which nothing corrects when no IMU factor is added
+            velocity = np.asarray(self.odom.last.linear_velocity, float)
+            up_base = up_base - np.cross(T_base_imu[:3, :3] @ rate, velocity)
         g = self.config.imu.gravity
         if not 0.7 * g < np.linalg.norm(up_base) < 1.3 * g:
             self._skip("imu", "gravity_check_inconclusive")
@@ -475,9 +496,17 @@ class GraphBackend:
             points_det = np.array([np.asarray(d.point_base, float) for d in detections])
             heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
             if cfg.landmark.axis_point_at_origin_height:  # no lever arm from roll/pitch to the sighting (config.py)
-                heights = heights - points_det[:, 2]
-                points_det[:, 2] = 0.0
-            points = transform_points(T_base_det, points_det)  # the axis points in the base frame
+                # moved to the base's height along the best vertical at hand: with IMU factors the graph's (the guess's,
+                # from the optimised previous keyframe), else the detection frame's (the front end's tilt since the
+                # first keyframe's gravity). The latter was 3 mrad off on the young loop where the graph's was 0.3,
+                # times the sightings' heights above the base, up to 4 m on its slope.
+                up = guess[2, :3] if self._imu_holds_tilt() else T_base_det[:3, 2]  # the vertical in the base frame
+                points = transform_points(T_base_det, points_det)
+                lift = points @ up
+                heights = heights - lift
+                points = points - lift[:, None] * up
+            else:
+                points = transform_points(T_base_det, points_det)  # the axis points in the base frame
             radii = np.array([float(d.radius) for d in detections])
             R2 = (guess @ T_base_det)[:2, :2]
             cov_det = np.stack([self.noise.landmark_covariance(d.covariance_xy, p) for d, p in zip(detections, points_det)])
@@ -501,6 +530,10 @@ class GraphBackend:
             loop_closed = self._try_loop_closure(k, guess, graph, values)
         self.counters["landmarks_confirmed"] = len(lmap.confirmed())
         return changed, loop_closed
+
+    def _imu_holds_tilt(self) -> bool:
+        """IMU factors tie the keyframes' roll and pitch to gravity (the graph's vertical is the better one)."""
+        return self.config.use_imu and not self._imu_disabled_reason and self.counters["imu_factors"] > 0
 
     def _trunk_factor(self, k: int, landmark_id: int, obs: Observation) -> gtsam.CustomFactor:
         """The observation factor of X(k) and L(landmark_id), with the shared range bias D(0) when estimated."""
@@ -732,8 +765,19 @@ class GraphBackend:
         if not self._frame_stamps:
             return np.zeros(0), np.zeros((0, 4, 4))
         self._sync_poses()
-        poses = np.einsum("nij,njk->nik", self._kf_opt[np.asarray(self._frame_kf)], self._scaled(np.stack(self._frame_rel)))
-        return np.asarray(self._frame_stamps), poses
+        stamps = np.asarray(self._frame_stamps)
+        kf = np.asarray(self._frame_kf)
+        poses = np.einsum("nij,njk->nik", self._kf_opt[kf], self._scaled(np.stack(self._frame_rel)))
+        if self._bridged:  # the frames between two keyframes that the IMU joined: from the IMU, not the front end
+            idx = np.fromiter(self._bridged, dtype=np.int64, count=len(self._bridged))
+            k = kf[idx]
+            part = [self._bridged[i] for i in idx.tolist()]
+            whole = [self._bridges[j] for j in k.tolist()]
+            poses[idx] = bridge_poses(self._kf_opt[k], self._kf_opt[k + 1], np.stack([r for r, _ in part]),
+                                      np.stack([p for _, p in part]), stamps[idx] - np.asarray(self._kf_stamps)[k],
+                                      np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
+                                      np.array([w[2] for w in whole]), self.config.imu.gravity)
+        return stamps, poses
 
     def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
         """Stamps (K,) and optimised poses (K,4,4) of the keyframes (marginalised ones: their last estimate)."""

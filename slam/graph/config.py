@@ -104,10 +104,13 @@ class LandmarkConfig(StrictModel):
     frame: the detector takes z for the stems' direction, and on the young site's 30 % slope the base frame tilts
     them by 17 deg (half of the sightings then landed > 25 cm from any true stem)."""
     axis_point_at_origin_height: bool = True
-    """Measure each trunk at its breast-height axis point moved vertically to the height of the detection frame's
-    origin (the base), not at breast height: the sighting's world (x, y) then does not move with the keyframe's
-    roll and pitch, through which the sightings' own errors (a range bias that differs between thin and thick
-    stems) tilted the map on the mixed loop (APE 4.27 -> 1.43 cm, docs/slam-graph.md)."""
+    """Measure each trunk at its breast-height axis point moved vertically to the base's height, not at breast height:
+    the sighting's world (x, y) then does not move with the keyframe's roll and pitch, through which the sightings'
+    own errors (a range bias that differs between thin and thick stems) tilted the map on the mixed loop (APE 4.27 ->
+    1.43 cm, docs/slam-graph.md). With IMU factors "vertically" is along the graph's vertical at the keyframe's
+    initial guess, not the detection frame's z (without them it is that z): the detection frame carries the front
+    end's tilt error (3 mrad rms on the young loop, the graph's 0.3), which times the sightings' heights above the
+    base (up to 4 m on the young site's slope) moved them by up to 1-2 cm (young loop APE 1.32 -> 0.88 cm)."""
 
 
 class LoopConfig(StrictModel):
@@ -164,6 +167,13 @@ class GraphConfig(StrictModel):
     """Add trunk landmarks and their factors."""
     use_loop_closure: bool = True
     """Close loops by matching trunk constellations."""
+    frames_from_imu: bool = True
+    """Place the frames between two keyframes with the IMU's motion between their optimised poses
+    (``slam.graph.imu.bridge_poses``), not with the front end's motion from the previous keyframe: the front end's
+    poses jitter by about 5 mm from frame to frame (simulated young loop), which the keyframes' optimisation does not
+    see (young / mixed / mature loop APE 0.88 / 1.40 / 1.39 -> 0.65 / 1.01 / 0.82 cm, DBH RMSE 1.04 / 1.19 / 0.94 ->
+    0.78 / 0.79 / 0.50 cm). Frames after the last keyframe, and those of an interval without an IMU factor, keep the
+    front end's motion."""
     icp_information_scale: float = Field(0.1, gt=0, le=1)
     """Scale on the front end's ICP information (ICP information is known to be overconfident)."""
     icp_factor: Literal["drift", "between"] = "between"

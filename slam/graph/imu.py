@@ -31,6 +31,9 @@ class Preintegration:
     reason: str = ""
     """Empty when ``measurements`` is set; ``no_imu`` or ``imu_gap`` otherwise."""
     n_samples: int = 0
+    partial: tuple = ()
+    """With ``marks``: per mark stamp, the preintegrated rotation (3x3) and position (3,) m from ``t0`` to it (in the
+    base frame at ``t0``, gravity left out, as ``deltaRij``/``deltaPij``); empty when there is no measurement."""
 
 
 def base_frame_params(params: gtsam.PreintegrationCombinedParams) -> gtsam.PreintegrationCombinedParams:
@@ -95,14 +98,23 @@ class ImuBuffer:
 
     def mean_specific_force(self, t0: float, t1: float) -> np.ndarray | None:
         """Mean accelerometer reading (3,) m/s^2 in the IMU frame over ``[t0, t1]``, None without samples."""
+        return self._mean(self._accel, t0, t1)
+
+    def mean_angular_rate(self, t0: float, t1: float) -> np.ndarray | None:
+        """Mean gyro reading (3,) rad/s in the IMU frame over ``[t0, t1]``, None without samples."""
+        return self._mean(self._gyro, t0, t1)
+
+    def _mean(self, readings: list[np.ndarray], t0: float, t1: float) -> np.ndarray | None:
         lo = bisect.bisect_left(self._stamps, t0)
         hi = bisect.bisect_right(self._stamps, t1)
-        if hi <= lo:
-            return None
-        return np.mean(np.asarray(self._accel[lo:hi]), axis=0)
+        return np.mean(np.asarray(readings[lo:hi]), axis=0) if hi > lo else None
 
-    def integrate(self, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias) -> Preintegration:
-        """Preintegrate ``[t0, t1]`` (s) with the bias estimate ``bias``, then drop samples no longer needed."""
+    def integrate(self, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias, marks=()) -> Preintegration:
+        """Preintegrate ``[t0, t1]`` (s) with the bias estimate ``bias``, then drop samples no longer needed.
+
+        ``marks``: stamps (s) inside ``(t0, t1)``, sorted, where the partial preintegration is kept too (the frames
+        between two keyframes, see ``bridge_poses``); the pieces are split there.
+        """
         stamps = self._stamps
         if not stamps or stamps[-1] < t0 or t1 <= t0:
             self._drop_before(t1)
@@ -126,16 +138,22 @@ class ImuBuffer:
         if len(t) == n:  # no sample after the interval yet: hold the last one
             t, gyro, accel = np.r_[t, t[-1] + 1.0], np.vstack([gyro, gyro[-1]]), np.vstack([accel, accel[-1]])
         span = np.diff(t)
-        mid = 0.5 * (edges[:-1] + edges[1:])
-        w = np.clip((mid - t[:n]) / span, 0.0, 1.0)[:, None]
+        marks = np.asarray(marks, float).reshape(-1)
+        cuts = np.unique(np.r_[edges, marks[(marks > t0) & (marks < t1)]])  # the sample edges and the marks
+        mid = 0.5 * (cuts[:-1] + cuts[1:])
+        j = np.clip(np.searchsorted(t[:n], mid, side="right") - 1, 0, n - 1)  # the sample interval of each piece
+        w = np.clip((mid - t[j]) / span[j], 0.0, 1.0)[:, None]
         alpha = (gyro[1:] - gyro[:-1]) / span[:, None]
-        omega, force = to_base_frame(self.T_base_imu, (1 - w) * gyro[:-1] + w * gyro[1:],
-                                     (1 - w) * accel[:-1] + w * accel[1:], alpha)
-        for j, dt in enumerate(np.diff(edges)):
-            if dt > 0:
-                pim.integrateMeasurement(force[j], omega[j], float(dt))
+        omega, force = to_base_frame(self.T_base_imu, (1 - w) * gyro[j] + w * gyro[j + 1],
+                                     (1 - w) * accel[j] + w * accel[j + 1], alpha[j])
+        is_mark = np.isin(cuts[1:], marks)
+        partial = []
+        for i, dt in enumerate(np.diff(cuts)):
+            pim.integrateMeasurement(force[i], omega[i], float(dt))
+            if is_mark[i]:
+                partial.append((pim.deltaRij().matrix(), np.asarray(pim.deltaPij(), float)))
         self._drop_before(t1)
-        return Preintegration(pim, "", last - first)
+        return Preintegration(pim, "", last - first, tuple(partial))
 
     def _drop_before(self, t: float) -> None:
         """Forget samples before ``t`` but keep the one that holds at ``t``."""
@@ -147,6 +165,30 @@ class ImuBuffer:
 def imu_factor(x0: int, v0: int, x1: int, v1: int, b0: int, b1: int, pim: gtsam.PreintegratedCombinedMeasurements) -> gtsam.CombinedImuFactor:
     """The CombinedImuFactor of one keyframe interval (pose, velocity and bias random walk)."""
     return gtsam.CombinedImuFactor(x0, v0, x1, v1, b0, b1, pim)
+
+
+def bridge_poses(T0: np.ndarray, T1: np.ndarray, dR: np.ndarray, dp: np.ndarray, tau: np.ndarray, dR_T: np.ndarray,
+                 dp_T: np.ndarray, T: np.ndarray, gravity: float) -> np.ndarray:
+    """Poses (N,4,4) between two keyframe poses ``T0``, ``T1`` (N,4,4) from the IMU's motion between them.
+
+    ``dR`` (N,3,3), ``dp`` (N,3) m: the preintegration from ``T0`` to each pose, ``tau`` (N,) s after it; ``dR_T``,
+    ``dp_T``, ``T``: the same over the whole interval to ``T1``. The velocity at ``T0`` is the one that lands the
+    preintegrated position on ``T1``; the rotation that the preintegration leaves between its end and ``T1`` is spread
+    in proportion to ``tau / T``. Both ends are met exactly.
+    """
+    from scipy.spatial.transform import Rotation
+
+    g = np.array([0.0, 0.0, -float(gravity)])
+    R0, p0, R1, p1 = T0[:, :3, :3], T0[:, :3, 3], T1[:, :3, :3], T1[:, :3, 3]
+    s = (tau / T)[:, None]
+    v0T = p1 - p0 - 0.5 * g * (T**2)[:, None] - np.einsum("nij,nj->ni", R0, dp_T)  # the velocity at T0 times T
+    out = np.zeros((len(tau), 4, 4))
+    out[:, 3, 3] = 1.0
+    out[:, :3, 3] = p0 + s * v0T + 0.5 * g * (tau**2)[:, None] + np.einsum("nij,nj->ni", R0, dp)
+    left = np.einsum("nji,nkj,nkl->nil", dR_T, R0, R1)  # dR_T^T R0^T R1: what the preintegration misses at T1
+    spread = Rotation.from_rotvec(s * Rotation.from_matrix(left).as_rotvec()).as_matrix()
+    out[:, :3, :3] = np.einsum("nij,njk,nkl->nil", R0, dR, spread)
+    return out
 
 
 def predict(pim: gtsam.PreintegratedCombinedMeasurements, T_world_base: np.ndarray, velocity: np.ndarray,
