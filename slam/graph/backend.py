@@ -495,18 +495,16 @@ class GraphBackend:
             T_base_det = invert_se3(T_front) @ T_det_front
             points_det = np.array([np.asarray(d.point_base, float) for d in detections])
             heights = np.array([np.nan if d.height_above_ground is None else d.height_above_ground for d in detections])
+            points = transform_points(T_base_det, points_det)  # the axis points in the base frame
             if cfg.landmark.axis_point_at_origin_height:  # no lever arm from roll/pitch to the sighting (config.py)
                 # moved to the base's height along the best vertical at hand: with IMU factors the graph's (the guess's,
                 # from the optimised previous keyframe), else the detection frame's (the front end's tilt since the
                 # first keyframe's gravity). The latter was 3 mrad off on the young loop where the graph's was 0.3,
                 # times the sightings' heights above the base, up to 4 m on its slope.
                 up = guess[2, :3] if self._imu_holds_tilt() else T_base_det[:3, 2]  # the vertical in the base frame
-                points = transform_points(T_base_det, points_det)
                 lift = points @ up
                 heights = heights - lift
                 points = points - lift[:, None] * up
-            else:
-                points = transform_points(T_base_det, points_det)  # the axis points in the base frame
             radii = np.array([float(d.radius) for d in detections])
             R2 = (guess @ T_base_det)[:2, :2]
             cov_det = np.stack([self.noise.landmark_covariance(d.covariance_xy, p) for d, p in zip(detections, points_det)])
