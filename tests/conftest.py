@@ -18,3 +18,18 @@ def drifting_loop():
     from slam.graph.synthetic import loop_scenario
 
     return loop_scenario(front_yaw_drift_deg_per_m=0.3, detection_noise_m=0.03, gap_deg=150.0, n_trunks=40, seed=3)
+
+
+def load_bench_script(name: str):
+    """``bench/<name>.py`` imported as a module (the benchmarks are scripts, not a package), registered in
+    ``sys.modules`` so that its dataclasses can look their module up."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module

@@ -1,21 +1,15 @@
 """The front-end evaluation bench's own parts: the truth-pose map it builds without a second raycast."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import sim  # noqa: F401  (sim before treeslam.config)
+from conftest import load_bench_script
 
 
 @pytest.fixture(scope="module")
 def frontend_eval():
-    path = Path(__file__).resolve().parents[1] / "bench" / "frontend_eval.py"
-    spec = importlib.util.spec_from_file_location("frontend_eval", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench_script("frontend_eval")
 
 
 def test_world_points_match_the_simulators_exact_placement(frontend_eval):

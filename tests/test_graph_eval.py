@@ -1,24 +1,16 @@
 """The graph evaluation bench's stem-doubling measures: axes fitted on each pass, and a known doubling found again;
 the pose measure cancels the one-sided fits' bias."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import sim  # noqa: F401  (sim before treeslam.config)
+from conftest import load_bench_script
 
 
 @pytest.fixture(scope="module")
 def graph_eval():
-    path = Path(__file__).resolve().parents[1] / "bench" / "graph_eval.py"
-    spec = importlib.util.spec_from_file_location("graph_eval", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_bench_script("graph_eval")
 
 
 def _two_passes(seed: int = 3):
