@@ -30,8 +30,8 @@ POSE_SCHEMA = "treeslam.pose/1"
 STATUS_SCHEMA = "treeslam.status/1"
 RESUME_GAP_WARN_S = 3.0
 """A resumed pipeline whose first scan comes more than this many seconds after its checkpoint logs a warning: the
-front end bridges the lost inputs by constant velocity, and on the young loop a 6 s gap left the rest of the map
-1.3-1.6 m off (a 3 s gap: 4 cm; ``docs/service.md``, "Crash-safe state")."""
+front end bridges the lost inputs by the wheel odometry's pose change (``MotionPrior.scan_motion``), which is as good
+as the odometry over that gap (``docs/service.md``, "Crash-safe state")."""
 
 
 def _pipeline_summary(stats: dict) -> dict:
