@@ -66,6 +66,8 @@ def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
             "total_wall_s": total_wall, "total_cpu_s": total_cpu, "rss": rss, "finish_s": time.perf_counter() - f0,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "stages": {k[5:-2]: v for k, v in stats.items() if k.startswith("time_")},
+            "keyframes_s": float(sum(getattr(pipeline.backend, "keyframe_seconds", []))),
+            "isam2_s": float(sum(getattr(pipeline.backend, "update_seconds", []))),
             "fallbacks": stats.get("fallbacks", 0), "map_points": stats.get("map_points", 0), "trees": stats.get("trees", 0),
             "keyframes": stats.get("keyframes", 0), "landmarks_confirmed": stats.get("landmarks_confirmed", 0)}
 
@@ -111,12 +113,14 @@ def report(r: dict) -> None:
     print(f"per scan, wall: median {np.median(wall):.1f} ms, p99 {np.percentile(wall, 99):.1f} ms, max {wall.max():.1f} ms; "
           f"CPU: median {np.median(cpu):.1f} ms, p99 {np.percentile(cpu, 99):.1f} ms")
     hz_wall, hz_cpu = n / r["total_wall_s"], n / r["total_cpu_s"]
-    print(f"end to end (decode + handle, IMU and odometry included): {hz_wall:.1f} Hz = {hz_wall / 10:.2f}x real time on the wall clock; "
+    print(f"end to end (decode + handle, IMU and odometry included; the closing finish() is not): {hz_wall:.1f} Hz = {hz_wall / 10:.2f}x real time on the wall clock; "
           f"{hz_cpu:.1f} scans per CPU-second = {hz_cpu / 10:.2f}x real time")
     minutes = [f"{m + 1}: {np.median(wall[600 * m:600 * (m + 1)]):.0f}/{np.median(cpu[600 * m:600 * (m + 1)]):.0f}"
                for m in range((n + 599) // 600)]
     print("median per scan by simulated minute, wall/CPU ms:", ", ".join(minutes))
-    print("stage seconds (all scans):", {k: round(v, 1) for k, v in r["stages"].items()})
+    back_end = (f"; back end keyframes {r['keyframes_s']:.1f} s (ISAM2 updates {r['isam2_s']:.1f} s, the rest trunk detection, "
+                f"association, factors)" if r["mode"] == "graph" else "")
+    print(f"stage seconds (all scans, wall): {({k: round(v, 1) for k, v in r['stages'].items()})}{back_end}")
     print("RSS MB (map voxels, millions) per simulated minute:", ", ".join(f"{t} s: {m:.0f} ({v / 1e6:.2f})" for t, m, v in r["rss"]),
           f"| peak {r['peak_rss_mb']:.0f} MB | map {r['map_points']} points | finish (map rebuild + DBH) {r['finish_s']:.1f} s")
 

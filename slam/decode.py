@@ -85,6 +85,8 @@ def _per_point_times(cloud: np.ndarray, stamp: float) -> np.ndarray:
         if raw.dtype.kind in "iu":
             # integer times are nanoseconds: an offset (Ouster t, Livox offset_time) or absolute
             t = raw.astype(np.float64) * 1e-9
+        elif raw.dtype == np.float32 and not (raw.size and np.nanmax(np.abs(raw)) > ABSOLUTE_TIME_THRESHOLD):
+            return raw.astype(np.float32)  # float32 offsets (Velodyne time): as they are, no float64 round trip
         else:
             t = raw.astype(np.float64)
         if t.size and np.nanmax(np.abs(t)) > ABSOLUTE_TIME_THRESHOLD:
@@ -109,13 +111,17 @@ def scan_from_ros(msg) -> Scan:
     times = _per_point_times(cloud, stamp)
     finite = np.isfinite(points)  # per column: ``.all(axis=1)`` over 3 columns and a 2-D boolean index cost ms per scan
     keep = finite[:, 0] & finite[:, 1] & finite[:, 2] & np.isfinite(times)
-    intensity = cloud["intensity"].astype(np.float32)[keep] if "intensity" in names else np.zeros(0, np.float32)
+    dense = bool(keep.all())  # every row finite (the usual case): the fresh arrays as they are, no compaction
+    intensity = cloud["intensity"].astype(np.float32) if "intensity" in names else np.zeros(0, np.float32)
     ring_name = next((r for r in RING_FIELDS if r in names), None)
-    ring = cloud[ring_name].astype(np.uint16)[keep] if ring_name else np.zeros(0, np.uint16)
+    ring = cloud[ring_name].astype(np.uint16) if ring_name else np.zeros(0, np.uint16)
+    if not dense:
+        points, times = np.compress(keep, points, axis=0), np.compress(keep, times)
+        intensity, ring = (intensity[keep] if len(intensity) else intensity), (ring[keep] if len(ring) else ring)
     return Scan(
         stamp=stamp,
-        points=np.compress(keep, points, axis=0),
-        times=np.compress(keep, times),
+        points=points,
+        times=times,
         intensity=intensity,
         ring=ring,
         frame_id=str(msg.header.frame_id),

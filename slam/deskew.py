@@ -23,8 +23,9 @@ def deskew_points(points: np.ndarray, times: np.ndarray, grid: np.ndarray, grid_
 
     ``grid`` (K,) and ``grid_poses`` (K,4,4) are base poses relative to the reference base frame.
     Each point gets the pose of its ``TIME_BIN_S`` bin composed with the lidar extrinsic; the
-    transform is applied as twelve gathered multiply-adds (float32), not a per-point matrix stack.
-    Returns float32 (N,3).
+    transform is applied as twelve gathered multiply-adds (float32), not a per-point matrix stack:
+    per output coordinate, four 1-D gathers from the (12, bins) table into contiguous columns (a
+    (N,12) row gather and strided (N,3) products took twice the time). Returns float32 (N,3).
     """
     if len(points) == 0:
         return np.zeros((0, 3), np.float32)
@@ -33,10 +34,15 @@ def deskew_points(points: np.ndarray, times: np.ndarray, grid: np.ndarray, grid_
     n_bins = int(bins.max()) + 1
     centers = t0 + (np.arange(n_bins) + 0.5) * TIME_BIN_S
     poses = interpolate_poses(grid, grid_poses, centers) @ T_base_lidar  # (bins, 4, 4): lidar at t -> base at ref
-    M = poses[:, :3, :].reshape(n_bins, 12).astype(np.float32)[bins]  # (N, 12) row-major [R | t]
-    p = np.asarray(points, np.float32)
-    x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-    out = M[:, 0:12:4] * x + M[:, 1:12:4] * y + M[:, 2:12:4] * z + M[:, 3:12:4]
+    M = np.ascontiguousarray(poses[:, :3, :].reshape(n_bins, 12).astype(np.float32).T)  # (12, bins): rows of [R | t]
+    x, y, z = np.ascontiguousarray(np.asarray(points, np.float32).T)
+    out = np.empty((len(x), 3), np.float32)
+    for r in range(3):  # out[:, r] = R[r, 0] x + R[r, 1] y + R[r, 2] z + t[r], in that order (float32)
+        column = out[:, r]
+        np.multiply(M[4 * r].take(bins), x, out=column)
+        column += M[4 * r + 1].take(bins) * y
+        column += M[4 * r + 2].take(bins) * z
+        column += M[4 * r + 3].take(bins)
     return out
 
 

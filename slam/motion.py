@@ -16,8 +16,6 @@ scan metres off, where ICP no longer converges.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -35,34 +33,64 @@ def _so3_exp(rotvecs: np.ndarray) -> np.ndarray:
 
 
 class _Series:
-    """A short time series of 3-vectors with linear interpolation; bounded by ``BUFFER_SECONDS``."""
+    """A short time series of 3-vectors with linear interpolation; bounded by ``BUFFER_SECONDS``.
+
+    Held in growable arrays (amortised O(1) appends): a query slices the few samples around it
+    instead of converting the whole buffer (1000 gyro samples at 200 Hz) per call.
+    """
 
     def __init__(self) -> None:
-        self.t: deque[float] = deque()
-        self.v: deque[np.ndarray] = deque()
+        self._t = np.empty(256)
+        self._v = np.empty((256, 3))
+        self._lo = self._hi = 0  # the live samples are [_lo, _hi)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Stamps (n,) s, strictly increasing (a view)."""
+        return self._t[self._lo : self._hi]
+
+    @property
+    def v(self) -> np.ndarray:
+        """Values (n,3) (a view)."""
+        return self._v[self._lo : self._hi]
 
     def add(self, t: float, value: np.ndarray) -> None:
-        if self.t and t <= self.t[-1]:
+        if self._hi > self._lo and t <= self._t[self._hi - 1]:
             return
-        self.t.append(t)
-        self.v.append(np.asarray(value, float))
-        while self.t and self.t[0] < t - BUFFER_SECONDS:
-            self.t.popleft()
-            self.v.popleft()
+        if self._hi == len(self._t):  # full: move the live samples down, or grow
+            n = self._hi - self._lo
+            if 2 * n > len(self._t):
+                self._t, self._v = np.resize(self._t, 2 * len(self._t)), np.resize(self._v, (2 * len(self._t), 3))
+            self._t[:n], self._v[:n] = self._t[self._lo : self._hi], self._v[self._lo : self._hi]
+            self._lo, self._hi = 0, n
+        self._t[self._hi] = t
+        self._v[self._hi] = value
+        self._hi += 1
+        while self._t[self._lo] < t - BUFFER_SECONDS:
+            self._lo += 1
+
+    def extend(self, t: list[float], v: list[np.ndarray]) -> None:
+        """Samples from ``state()`` (time-ordered)."""
+        for ti, vi in zip(t, v):
+            self.add(ti, vi)
 
     def __len__(self) -> int:
-        return len(self.t)
+        return self._hi - self._lo
 
     def covers(self, t0: float, t1: float, slack: float) -> bool:
-        return len(self.t) >= 1 and self.t[0] <= t0 + slack and self.t[-1] >= t1 - slack
+        return self._hi > self._lo and self._t[self._lo] <= t0 + slack and self._t[self._hi - 1] >= t1 - slack
 
     def stamps_between(self, t0: float, t1: float) -> np.ndarray:
-        t = np.fromiter(self.t, float, len(self.t))
-        return t[(t > t0) & (t < t1)]
+        t = self.t
+        return t[np.searchsorted(t, t0, side="right") : np.searchsorted(t, t1, side="left")]
 
     def at(self, query: np.ndarray) -> np.ndarray:
-        t = np.fromiter(self.t, float, len(self.t))
-        v = np.asarray(self.v)
+        """Values (len(query),3) interpolated at ``query`` (s); the ends are held outside the series."""
+        t, v = self.t, self.v
+        # the samples that bracket the queries: np.interp on them gives the same values as on the whole series
+        lo = max(int(np.searchsorted(t, np.min(query), side="right")) - 1, 0)
+        hi = int(np.searchsorted(t, np.max(query), side="left")) + 1
+        t, v = t[lo:hi], v[lo:hi]
         return np.column_stack([np.interp(query, t, v[:, i]) for i in range(3)])
 
 
@@ -92,15 +120,14 @@ class MotionPrior:
 
     def state(self) -> dict:
         """Plain data (lists and arrays) to resume from: the buffered rates, the constant-velocity model, the odometry poses."""
-        series = {name: (list(getattr(self, name).t), [v.copy() for v in getattr(self, name).v]) for name in ("gyro", "odom_velocity", "odom_rate")}
+        series = {name: (getattr(self, name).t.tolist(), list(getattr(self, name).v.copy())) for name in ("gyro", "odom_velocity", "odom_rate")}
         return {"series": series, "cv_linear": self.cv_linear.copy(), "cv_angular": self.cv_angular.copy(),
                 "odom_pose": self.odom_pose, "odom_pose_at_last_scan": self.odom_pose_at_last_scan}
 
     def restore(self, state: dict) -> None:
         for name, (t, v) in state["series"].items():
             series = _Series()
-            series.t.extend(t)
-            series.v.extend(v)
+            series.extend(t, v)
             setattr(self, name, series)
         self.cv_linear, self.cv_angular = np.asarray(state["cv_linear"]), np.asarray(state["cv_angular"])
         self.odom_pose = state.get("odom_pose")  # checkpoints written before 15 Dec have none
@@ -153,16 +180,17 @@ class MotionPrior:
         dt = np.diff(grid)
         steps = _so3_exp(omega * dt[:, None])
         halves = _so3_exp(0.5 * omega * dt[:, None])  # midpoint rule: second-order accurate on arcs
+        # R_{k+1} = R_k steps_k and p_{k+1} = p_k + R_k (halves_k vel_k dt_k): only the rotation chain is a loop
+        # (a few dozen 3x3 products per interval); the rest is batched, the same products and sums in the same order
+        R = np.empty((len(grid), 3, 3))
+        R[0] = np.eye(3)
+        for k in range(len(dt)):
+            np.matmul(R[k], steps[k], out=R[k + 1])
+        moves = np.matmul(halves, (vel * dt[:, None])[:, :, None])  # (K,3,1): each step's move in its start frame
         poses = np.zeros((len(grid), 4, 4))
         poses[:, 3, 3] = 1.0
-        R = np.eye(3)
-        p = np.zeros(3)
-        poses[0, :3, :3] = R
-        for k in range(len(dt)):  # a few dozen steps per interval, not per point
-            p = p + R @ (halves[k] @ (vel[k] * dt[k]))
-            R = R @ steps[k]
-            poses[k + 1, :3, :3] = R
-            poses[k + 1, :3, 3] = p
+        poses[:, :3, :3] = R
+        poses[1:, :3, 3] = np.cumsum(np.matmul(R[:-1], moves)[:, :, 0], axis=0)
         if t1 < t0:  # integrated forward from t1: re-express relative to t0 (the grid's end)
             poses = invert_se3(poses[-1]) @ poses
         return grid, poses

@@ -74,3 +74,45 @@ def test_deskewing_reduces_the_spread_of_points_on_trunk_surfaces_at_1_m_s():
     assert spread_skewed > 0.02
     assert spread_sharp < 0.01
     assert spread_sharp < 0.3 * spread_skewed
+
+
+def test_buffered_rates_interpolate_as_over_the_whole_buffer_and_survive_a_checkpoint():
+    rng = np.random.default_rng(3)
+    prior = MotionPrior()
+    stamps = np.cumsum(rng.uniform(0.001, 0.009, 3000))  # 15 s at irregular steps: the 5 s buffer compacts and moves
+    rates = rng.normal(0.0, 0.5, (len(stamps), 3))
+    for t, w in zip(stamps, rates):
+        prior.add_imu(ImuSample(float(t), w, np.array([0.0, 0.0, 9.81])))
+    prior.add_imu(ImuSample(float(stamps[10]), np.ones(3), np.zeros(3)))  # out of order: ignored
+    kept = stamps >= stamps[-1] - 5.0
+    np.testing.assert_array_equal(prior.gyro.t, stamps[kept])
+    for query in (rng.uniform(stamps[-1] - 6.0, stamps[-1] + 1.0, 400), np.array([stamps[-1]]), np.array([stamps[-1] - 4.0])):
+        expected = np.column_stack([np.interp(query, stamps[kept], rates[kept, i]) for i in range(3)])
+        np.testing.assert_array_equal(prior.gyro.at(query), expected)
+    inner = stamps[(stamps > stamps[-1] - 1.0) & (stamps < stamps[-1] - 0.5)]
+    np.testing.assert_array_equal(prior.gyro.stamps_between(stamps[-1] - 1.0, stamps[-1] - 0.5), inner)
+    resumed = MotionPrior()
+    resumed.restore(prior.state())
+    t1 = float(stamps[-1])
+    np.testing.assert_array_equal(resumed.relative_motion(t1 - 0.3, t1 - 0.2), prior.relative_motion(t1 - 0.3, t1 - 0.2))
+
+
+def test_deskewed_points_equal_a_per_point_transform_by_their_time_bins_pose():
+    from scipy.spatial.transform import Rotation
+
+    from slam.deskew import TIME_BIN_S, deskew_points
+    from treeslam.geometry import interpolate_poses
+
+    rng = np.random.default_rng(4)
+    grid = np.linspace(10.0, 10.1, 21)
+    poses = np.stack([se3(Rotation.from_rotvec([0.01 * k, -0.02 * k, 0.3 * k / 20]).as_matrix(), [0.05 * k, 0.01 * k, 0.0])
+                      for k in range(len(grid))])
+    T_base_lidar = se3(Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix(), [0.1, 0.0, 0.9])
+    points = rng.uniform(-20.0, 20.0, (5000, 3)).astype(np.float32)
+    times = rng.uniform(10.0, 10.1, 5000)  # unsorted
+    out = deskew_points(points, times, grid, poses, T_base_lidar)
+    bins = np.floor((times - times.min()) / TIME_BIN_S)
+    per_point = interpolate_poses(grid, poses, times.min() + (bins + 0.5) * TIME_BIN_S) @ T_base_lidar
+    expected = np.einsum("nij,nj->ni", per_point[:, :3, :3], points.astype(float)) + per_point[:, :3, 3]
+    assert out.dtype == np.float32 and out.shape == (5000, 3) and out.flags.c_contiguous
+    np.testing.assert_allclose(out, expected, atol=2e-5)  # float32 arithmetic on 20 m coordinates
