@@ -12,7 +12,8 @@ odometry, are recorded and replayed through ``GraphBackend`` in each variant:
     truth poses      the map built from the true poses (the DBH reference)
 
 Each variant's map is rebuilt from its poses (the pipeline's own clouds) and
-DBH is run on it (``slam.trees.trees_on_map``). Figures: APE RMSE (evo, SE(3)
+DBH is run on it (``slam.trees.trees_on_map``), each point weighted by its voxel's hit count as the pipeline's
+``finish`` does (``unweighted_*``: the same map with every point counted once; ``--unweighted`` scores only that). Figures: APE RMSE (evo, SE(3)
 alignment), DBH RMSE / bias / fail rate (``dbh.evaluate``), and stem doubling
 (``doubling_*``): for every true tree with a box on the whole map, the distance
 between its breast-height axes fitted (``dbh.estimate.estimate_trees``, the map
@@ -145,26 +146,56 @@ class CachedDetector:
                 pickle.dump(self.memo, fh)
 
 
-def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = ""):
+def recount_hits(clouds, events, voxel: float, revisit_s: float) -> list:
+    """Per cloud of ``clouds`` (the pipeline's ``_clouds``), its points' hit counts as the pipeline's map stage counts
+    them (``VoxelSet`` with passes, the front end's poses), for a recording made before the map counted hits: each
+    frame's points are its cloud's (first) and the other voxels of its recorded detection cloud. An approximation:
+    the detection cloud holds one point per voxel (a voxel's returns count once per scan) and stops at
+    ``DETECTION_RANGE_M`` (farther returns are not counted, unless a point is new to the map there)."""
+    from slam.localmap import VoxelSet, voxel_keys
+    from treeslam.geometry import transform_points
+
+    coverage = VoxelSet(voxel, revisit_s=revisit_s)
+    fresh = {float(stamp): cloud for stamp, cloud in clouds}
+    slots = {}
+    for kind, frame in events:
+        if kind != "frame" or frame.detection_cloud_base is None:
+            continue
+        stamp = float(frame.stamp)
+        own = transform_points(frame.T_world_base, fresh.get(stamp, np.zeros((0, 3), np.float32)).astype(np.float64))
+        dense = transform_points(frame.T_world_base, frame.detection_cloud_base.astype(np.float64))
+        dense = dense[~np.isin(voxel_keys(dense, voxel), voxel_keys(own, voxel))]  # the cloud's voxels once
+        first, _, slot = coverage.insert(np.concatenate([own, dense]), stamp, with_slots=True)
+        slots[stamp] = slot[: len(own)]  # the cloud's points come first, one per voxel: the first of their voxels
+    # a point whose block this recount closed (its passes placed apart from the pipeline's) counts itself
+    return [np.maximum(coverage.hits(slots[float(stamp)]), 1) if float(stamp) in slots else np.ones(len(cloud), np.uint16)
+            for stamp, cloud in clouds]
+
+
+def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = "", recount: bool = False):
     """``record`` once, or load its result from the pickle ``cache`` (written when missing).
 
-    Returns (config, sim, pipeline, events, front_seconds); a loaded pipeline only serves ``map_points``.
+    Returns (config, sim, pipeline, events, front_seconds, cloud_hits); a loaded pipeline only serves ``map_points``;
+    ``cloud_hits`` per cloud of ``pipeline._clouds``, its points' hit counts (``recount_hits`` for an older cache, or
+    with ``recount``).
     """
     from sim.run import Simulation
     from slam.pipeline import Pipeline
 
     if cache and os.path.exists(cache):
         with open(cache, "rb") as fh:
-            config, events, clouds, front_seconds = pickle.load(fh)
+            config, events, clouds, front_seconds, *hits = pickle.load(fh)
         config = type(config).model_validate(config.model_dump(mode="json"))  # fields added since the pickle
         pipeline = Pipeline(config)
         pipeline._clouds = clouds
-        return config, Simulation(config), pipeline, events, front_seconds
+        hits = hits[0] if hits and not recount else recount_hits(clouds, events, config.slam.map_voxel, config.slam.map_revisit_s)
+        return config, Simulation(config), pipeline, events, front_seconds, hits
     config, sim, pipeline, recorder, front_seconds = record(site, speed, seed, duration)
+    hits = [pipeline.map.hits(slots) for slots in pipeline._cloud_slots]
     if cache:
         with open(cache, "wb") as fh:
-            pickle.dump((config, recorder.events, pipeline._clouds, front_seconds), fh)
-    return config, sim, pipeline, recorder.events, front_seconds
+            pickle.dump((config, recorder.events, pipeline._clouds, front_seconds, hits), fh)
+    return config, sim, pipeline, recorder.events, front_seconds, hits
 
 
 def replay(events, graph_config, extrinsics, detector):
@@ -179,7 +210,9 @@ def replay(events, graph_config, extrinsics, detector):
             backend.add_odom(msg)
         else:
             backend.add_frame(msg)
-    return backend, time.perf_counter() - started
+    seconds = time.perf_counter() - started
+    backend.smooth()  # the final batch over the whole graph when states left the window, as Pipeline.finish runs it
+    return backend, seconds
 
 
 def axes_of_pass(pipeline, poses_by_stamp, stamps, config):
@@ -216,21 +249,25 @@ def detector_doubling(pipeline, stamps, poses, truth_xy, config, pass_fraction=P
     return np.asarray(out)
 
 
-def placed_clouds(clouds, poses_by_stamp, T_base_lidar):
+def placed_clouds(clouds, poses_by_stamp, T_base_lidar, hits=None):
     """Clouds ``[(stamp, points_base (M,3))]`` moved by their poses: points (N,3) float32 and each point's lidar
-    position (N,3) float32 (the scan pose's; within 10 cm of the point's own at 1 m/s), metres."""
+    position (N,3) float32 (the scan pose's; within 10 cm of the point's own at 1 m/s), metres; with ``hits`` (per
+    cloud, (M,) counts) also the placed points' hits (N,)."""
     from treeslam.geometry import transform_points
 
-    points, views = [], []
-    for stamp, cloud in clouds:
+    points, views, counts = [], [], []
+    for i, (stamp, cloud) in enumerate(clouds):
         T = poses_by_stamp.get(stamp)
         if T is None or cloud is None or not len(cloud):
             continue
         points.append(transform_points(T, np.asarray(cloud, np.float64)).astype(np.float32))
         views.append(np.broadcast_to((T @ T_base_lidar[:, 3])[:3].astype(np.float32), (len(cloud), 3)))
+        if hits is not None:
+            counts.append(hits[i])
     if not points:
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
-    return np.concatenate(points), np.concatenate(views)
+        points, views, counts = [np.zeros((0, 3), np.float32)], [np.zeros((0, 3), np.float32)], [np.zeros(0, np.uint16)]
+    out = np.concatenate(points), np.concatenate(views)
+    return out if hits is None else (*out, np.concatenate(counts) if counts else np.zeros(0, np.uint16))
 
 
 def thinned(points, views, voxel):
@@ -364,7 +401,8 @@ def paired_pass_clouds(detection_clouds, stamps, poses, truth_poses, voxel, T_ba
     return variant, truth
 
 
-def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False):
+def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False,
+                     cloud_hits=None):
     from dbh.evaluate import evaluate_dbh
     from slam.evaluation import trajectory_errors
     from slam.trees import map_trees, trees_on_map
@@ -376,11 +414,14 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
     truth_dbh = np.array([t.dbh_m for t in sim.forest.trees])
     T_base_lidar = pipeline.extrinsics.T_base_lidar
-    points, views = placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar)
+    # the map as the pipeline rebuilds it: its clouds moved by these poses, each point weighted by its voxel's hits
+    points, views, *weights = placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar, cloud_hits)
+    weights = weights[0] if weights else None
     ground, boxes = map_trees(points, config)
 
-    def scored(viewpoints):
-        trees, _ = trees_on_map(points, config, landmarks=landmarks, ground=ground, boxes=boxes, viewpoints=viewpoints)
+    def scored(viewpoints, weights=weights):
+        trees, _ = trees_on_map(points, config, landmarks=landmarks, ground=ground, boxes=boxes, viewpoints=viewpoints,
+                                weights=weights)
         return evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
                             [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth_poses[:, :3, 3],
                             max_distance_m=config.slam.map_max_range)
@@ -396,6 +437,9 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     detector = detector_doubling(pipeline, stamps, aligned, truth_xy, config)
     row = {"variant": name, "ape_rmse_m": round(ape["ape_rmse"], 4), "ape_max_m": round(ape["ape_max"], 4)}
     row.update(evaluation.summary())
+    if weights is not None:  # the same map's DBH with every point counted once (the map before the hit counts)
+        unweighted = scored(None, None).summary()
+        row.update({f"unweighted_{k}": unweighted[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
     if use_viewpoints:  # the same map's DBH with each point's lidar position given to the fits
         with_views = scored(views).summary()
         row.update({f"viewpoints_{k}": with_views[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
@@ -428,6 +472,10 @@ def main() -> None:
                         "and the detector")
     parser.add_argument("--viewpoints", action="store_true", help="also score the map DBH with each point's lidar "
                         "position given to the fits (``estimate_trees(viewpoints=)``: viewpoints_* columns)")
+    parser.add_argument("--unweighted", action="store_true", help="score the map DBH without the points' hit counts "
+                        "(the map before 15 Dec: every point counts once)")
+    parser.add_argument("--recount-hits", action="store_true", help="recount the hits from the recording's detection "
+                        "clouds (``recount_hits``, what a cache made before 15 Dec 07:04 UTC gets) even when it holds them")
     parser.add_argument("--variants", default="", help="JSON list of [name, graph-config overrides] replacing the "
                         "ablations, e.g. [[\"+loop closure\", {}]]")
     args = parser.parse_args()
@@ -445,7 +493,10 @@ def main() -> None:
     rows = []
     for site in args.sites.split(","):
         cache = args.cache.replace("SITE", site) if args.cache else ""
-        config, sim, pipeline, events, front_seconds = load_or_record(site, args.speed, args.seed, args.duration, cache)
+        config, sim, pipeline, events, front_seconds, cloud_hits = load_or_record(site, args.speed, args.seed, args.duration, cache,
+                                                                                  args.recount_hits)
+        if args.unweighted:
+            cloud_hits = None
         frames = [m for k, m in events if k == "frame"]
         detection_clouds = {float(f.stamp): f.detection_cloud_base for f in frames}
         stamps, front = np.array([f.stamp for f in frames]), np.stack([f.T_world_base for f in frames])
@@ -461,13 +512,14 @@ def main() -> None:
             info = {"backend_s": round(seconds, 1), "keyframes": stats.get("keyframes", 0),
                     "landmarks": stats.get("landmarks_confirmed", 0), "loop_closures": stats.get("loop_closures", 0),
                     "isam2_ms_median": round(stats.get("isam2_update_ms_median", float("nan")), 2),
+                    "final_batch_s": round(stats.get("final_batch_s", 0.0), 2),
                     "icp_scale": round(stats.get("icp_scale", 1.0), 5), "trunk_range_bias_cm": round(100 * stats.get("trunk_range_bias_m", 0.0), 2)}
             results.append((name, s, p, backend.trees(), info))
         detector.save()
         results.append(("truth poses", stamps, sim.base_poses(stamps), [], {}))
         for name, s, p, landmarks, info in results:
             row = {"site": site, **evaluate_variant(name, s, p, landmarks, sim, pipeline, config, detection_clouds,
-                                                    args.viewpoints), **info}
+                                                    args.viewpoints, cloud_hits), **info}
             rows.append(row)
             print(json.dumps({k: v for k, v in row.items() if k != "per_tree"}), flush=True)
     if args.json:

@@ -179,6 +179,7 @@ slam:
       prune_after_keyframes: 10
       merge_distance_m: 0.15
       submap_frames: 5
+      submap_from_imu: true
       detect_in_level_frame: true
       axis_point_at_origin_height: true
     loop:
@@ -196,6 +197,7 @@ slam:
       extra_iterations: 0
       loop_iterations: 3
       window_s: 120.0
+      final_batch: false
 service:
   vehicle: husky
   prefix: null

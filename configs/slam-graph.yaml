@@ -62,6 +62,7 @@ slam:
       prune_after_keyframes: 10
       merge_distance_m: 0.15
       submap_frames: 5
+      submap_from_imu: true
       detect_in_level_frame: true
       axis_point_at_origin_height: true
     loop:

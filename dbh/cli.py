@@ -48,7 +48,7 @@ def dbh(
         source = f"{len(tree_boxes)} detected trunks"
     log.info("%s in %d points", source, len(cloud.points))
     with progress_bar("dbh", unit="cyl", enabled=not quiet and len(tree_boxes) > 0) as on_progress:
-        trees = estimate_trees(cloud.points, tree_boxes, ground, cfg.dbh, on_progress=on_progress)
+        trees = estimate_trees(cloud.points, tree_boxes, ground, cfg.dbh, on_progress=on_progress, weights=cloud.weights)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_trees_csv(out, trees)
     dump_config(cfg, out.parent, name=f"{out.stem}.config.yaml")

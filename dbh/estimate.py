@@ -109,6 +109,8 @@ class TreeSlices:
     status: list[str]
     reason: list[str]
     viewpoints: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    """Each slice point's relative weight (K,) (a map voxel's hit count), or None: every point counts once."""
 
     def __len__(self) -> int:
         return len(self.tree_ids)
@@ -129,11 +131,14 @@ def select_slices(
     config: DbhConfig,
     thickness_m: float | None = None,
     viewpoints: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> TreeSlices:
     """Points of each box between breast height - h/2 and + h/2 (h = ``thickness_m`` or the config's).
 
     ``viewpoints (N, 3)``, optional: the sensor position each point was measured from (m); kept with the
-    slice points so the fit can model the range noise along each ray.
+    slice points so the fit can model the range noise along each ray. ``weights (N,)``, optional, > 0: each
+    point's relative weight (a thinned map's hit count per voxel, ``dbh.io.read_weights``), kept with the slice
+    points for the weighted fit.
     """
     thickness = config.slice_thickness_m if thickness_m is None else thickness_m
     points = np.asarray(points, float)
@@ -141,6 +146,10 @@ def select_slices(
         viewpoints = np.asarray(viewpoints, float)
         if viewpoints.shape != points.shape:
             raise InputError(f"viewpoints must have the points' shape {points.shape}, got {viewpoints.shape}")
+    if weights is not None:
+        weights = np.asarray(weights, float).reshape(-1)
+        if len(weights) != len(points) or not np.all(np.isfinite(weights) & (weights > 0)):
+            raise InputError(f"weights must be {len(points)} positive finite values, got {len(weights)}")
     T = len(boxes)
     tree_ids = np.array([b.tree_id for b in boxes], np.int64)
     centers = np.array([b.center_xy for b in boxes], float).reshape(T, 2)
@@ -156,7 +165,8 @@ def select_slices(
         near = np.abs(hag - config.breast_height_m) <= thickness / 2.0 + SELECTION_MARGIN_M
         points = points[near]
         viewpoints = None if viewpoints is None else viewpoints[near]
-    chunks_points, chunks_index, chunks_views = [], [], []
+        weights = None if weights is None else weights[near]
+    chunks_points, chunks_index, chunks_views, chunks_weights = [], [], [], []
     if T and len(points):
         from scipy.spatial import cKDTree
 
@@ -188,12 +198,18 @@ def select_slices(
             chunks_index.append(np.full(int(keep.sum()), t, np.int64))
             if viewpoints is not None:
                 chunks_views.append(viewpoints[np.asarray(near_lists[t], np.int64)][keep])
+            if weights is not None:
+                chunks_weights.append(weights[np.asarray(near_lists[t], np.int64)][keep])
     sel_points = np.concatenate(chunks_points) if chunks_points else np.zeros((0, 3))
     sel_index = np.concatenate(chunks_index) if chunks_index else np.zeros(0, np.int64)
     sel_views = None
     if viewpoints is not None:
         sel_views = np.concatenate(chunks_views) if chunks_views else np.zeros((0, 3))
-    return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason, sel_views)
+    sel_weights = None
+    if weights is not None:
+        sel_weights = np.concatenate(chunks_weights) if chunks_weights else np.zeros(0)
+    return TreeSlices(tree_ids, centers, z_ground, breast_z, sel_points, sel_index, thickness, status, reason, sel_views,
+                      sel_weights)
 
 
 def _vote(diameters: np.ndarray, sigmas: np.ndarray, ok: np.ndarray, voting: str, rms: np.ndarray | None = None,
@@ -281,6 +297,7 @@ def fit_slices(
     inside = np.abs(dz) <= h / 2.0
     pts, tidx, dz = slices.points[inside], slices.tree_index[inside], dz[inside]
     views = None if slices.viewpoints is None else slices.viewpoints[inside]
+    wts = None if slices.weights is None else slices.weights[inside]
     nrm = normals[inside] if needs_normals else None
     n_points = np.bincount(tidx, minlength=T)
     continuous = None
@@ -335,6 +352,7 @@ def fit_slices(
         V = None
         if views is not None:
             V = np.where(mask[..., None], views[rows][np.maximum(index, 0)], P)
+        W = None if wts is None else np.where(mask, wts[rows][np.maximum(index, 0)], 0.0)
         try:
             fit = fit_cylinder_batch(
                 P,
@@ -357,6 +375,7 @@ def fit_slices(
                 viewpoints=V,
                 noise_sigma=config.range_noise_m,
                 min_gap_deg=config.noise_min_gap_deg,
+                weights=W,
             )
             too_tilted = fit.ok & (fit.axis[:, 2] < np.cos(np.radians(config.max_tilt_deg)))
             if too_tilted.any():
@@ -441,11 +460,15 @@ def estimate_trees(
     config: DbhConfig | None = None,
     on_progress: ProgressCallback | None = None,
     viewpoints: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> list[TreeDbh]:
     """DBH of every box's tree in a map ``points (N, 3)`` over ``ground``; one result per box, in order.
 
     ``viewpoints (N, 3)``, optional: each point's sensor position (m), for the range-noise model of the fit.
+    ``weights (N,)``, optional, > 0: each point's relative weight, e.g. the hit count of a thinned map's voxel
+    (one point kept per 2 cm voxel over a thousand scans fills a stem's range-noise shell evenly, and its
+    outer half holds more voxels than its inner half: unweighted, the cylinder sits outside the bark).
     """
     config = config or DbhConfig()
-    slices = select_slices(points, boxes, ground, config, viewpoints=viewpoints)
+    slices = select_slices(points, boxes, ground, config, viewpoints=viewpoints, weights=weights)
     return fit_slices(slices, config, on_progress=on_progress)

@@ -138,12 +138,15 @@ class CircleBatch:
     ok: np.ndarray
 
 
-def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "hyper") -> CircleBatch:
+def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "hyper",
+                weights: np.ndarray | None = None) -> CircleBatch:
     """Algebraic circle fits of B padded 2D point sets ``xy (B, M, 2)``.
 
     ``method`` is ``hyper`` (Al-Sharadqah & Chernov 2009, unbiased on short
     arcs), ``pratt`` or ``taubin``. Sets with fewer than 3 points, or
     degenerate (collinear) ones, come back with ``ok`` False and NaN.
+    ``weights (B, M)``, optional, > 0: each point's relative weight (a map voxel's hit count), which
+    the moments are taken with (a point of weight k counts as k points there).
     """
     xy = np.asarray(xy, float)
     if mask is None:
@@ -151,18 +154,26 @@ def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "h
     if method not in CIRCLE_METHODS:
         raise ValueError(f"unknown circle fit {method!r}; expected one of {CIRCLE_METHODS}")
     B = xy.shape[0]
-    m = mask.astype(float)
-    n = m.sum(axis=1)
-    centroid = _masked_mean(xy, mask)
+    count = mask.sum(axis=1)
+    if weights is None:
+        m = mask.astype(float)
+        n = m.sum(axis=1)
+        centroid = _masked_mean(xy, mask)
+    else:  # every row scaled by sqrt(weight): the design's moment matrix is the weighted one
+        w = np.where(mask, weights, 0.0)
+        m, n = np.sqrt(w), w.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            centroid = (xy * w[..., None]).sum(axis=1) / n[:, None]
     centroid = np.where(np.isfinite(centroid), centroid, 0.0)
-    X = (xy[..., 0] - centroid[:, None, 0]) * m
-    Y = (xy[..., 1] - centroid[:, None, 1]) * m
-    Z = X * X + Y * Y
+    dx = xy[..., 0] - centroid[:, None, 0]
+    dy = xy[..., 1] - centroid[:, None, 1]
+    X, Y = dx * m, dy * m
+    Z = X * X + Y * Y if weights is None else (dx * dx + dy * dy) * m
     with np.errstate(invalid="ignore", divide="ignore"):
-        z_mean = Z.sum(axis=1) / np.maximum(n, 1)
+        z_mean = Z.sum(axis=1) / np.maximum(n, 1) if weights is None else (Z * m).sum(axis=1) / n
     if method == "taubin":
         scale = 2.0 * np.sqrt(np.maximum(z_mean, _FLOAT_TINY))
-        Z0 = (Z - z_mean[:, None]) / scale[:, None] * m
+        Z0 = (Z - z_mean[:, None]) / scale[:, None] * m if weights is None else (Z - z_mean[:, None] * m) / scale[:, None]
         design = np.stack([Z0, X, Y], axis=-1)
         _, _, Vt = np.linalg.svd(design, full_matrices=False)
         A3 = Vt[:, 2, :]
@@ -189,7 +200,7 @@ def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "h
     with np.errstate(invalid="ignore", divide="ignore"):
         center = -A[:, 1:3] / (2.0 * A[:, :1]) + centroid
         radius = np.sqrt(A[:, 1] ** 2 + A[:, 2] ** 2 - 4.0 * A[:, 0] * A[:, 3]) / np.abs(A[:, 0]) / 2.0
-    ok = (n >= 3) & np.isfinite(radius) & np.all(np.isfinite(center), axis=1) & (radius > 0)
+    ok = (count >= 3) & np.isfinite(radius) & np.all(np.isfinite(center), axis=1) & (radius > 0)
     center = np.where(ok[:, None], center, np.nan)
     radius = np.where(ok, radius, np.nan)
     return CircleBatch(center, radius, ok)
@@ -458,6 +469,7 @@ def fit_cylinders_nls(
     normals: np.ndarray | None = None,
     normals_weight: float = 1.0,
     iterations: int = 10,
+    weights: np.ndarray | None = None,
 ):
     """Batched non-linear least-squares cylinders (C_NLS; C_NLSN when ``normals`` are given).
 
@@ -469,10 +481,12 @@ def fit_cylinders_nls(
     gauge Lukacs et al. remove), and ``r`` changes; no constraint is ever
     active. Returns ``axis, center, radius, rms, radius_sigma, covariance``;
     ``covariance (B, 5, 5)`` is ``s^2 (J^T J)^-1`` of ``(u, v, s, t, r)`` in the
-    chart of the returned axis (``orthonormal_frames(axis)``).
+    chart of the returned axis (``orthonormal_frames(axis)``). ``weights (B, M)``, optional: each point's
+    relative weight (mean 1 over a set keeps ``rms`` and the covariance in points), which multiplies its
+    squared residual (its normals term too).
     """
-    m = mask.astype(float)
-    n = m.sum(axis=1)
+    m = _root_weights(mask, weights)
+    n = (m * m).sum(axis=1)
     a = axis0 / np.linalg.norm(axis0, axis=1, keepdims=True)
     c = center0.astype(float).copy()
     r = radius0.astype(float).copy()
@@ -521,10 +535,16 @@ def fit_cylinders_nls(
     # keep the axis pointing up and the axis point at the set's mean height along the axis
     a = a * np.where(a[:, 2:3] < 0, -1.0, 1.0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_along = (_dot(P - c.T[:, :, None], a) * m).sum(1) / n
+        mean_along = (_dot(P - c.T[:, :, None], a) * m * m).sum(1) / n
     c = c + np.nan_to_num(mean_along)[:, None] * a
     rms, radius_sigma, covariance = _cylinder_statistics(P, m, a, c, r)
     return a, c, np.abs(r), rms, radius_sigma, covariance
+
+
+def _root_weights(mask: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """The per-point factor (B, M) the residuals are multiplied by: the mask as 0/1, times sqrt(weight) when given."""
+    m = mask.astype(float)
+    return m if weights is None else m * np.sqrt(np.maximum(weights, 0.0))
 
 
 def _cylinder_jacobian(m, a, w, wa, rho):
@@ -543,8 +563,9 @@ def _cylinder_jacobian(m, a, w, wa, rho):
 
 
 def _cylinder_statistics(P, m, a, c, r):
-    """RMS residual (B,), radius standard error (B,) and chart covariance ``s^2 (J^T J)^-1`` (B, 5, 5); ``P`` channel-first."""
-    n = m.sum(axis=1)
+    """RMS residual (B,), radius standard error (B,) and chart covariance ``s^2 (J^T J)^-1`` (B, 5, 5); ``P`` channel-first,
+    ``m`` the residuals' factor (``_root_weights``)."""
+    n = (m * m).sum(axis=1)
     _, w, wa, rho, d = _cylinder_cost(P, m, a, c, r, None, 1.0)
     J, _, _ = _cylinder_jacobian(m, a, w, wa, rho)
     H = J @ np.swapaxes(J, 1, 2) + 1e-18 * np.eye(5)
@@ -670,8 +691,9 @@ def truncated_variance_ratio(c: np.ndarray) -> np.ndarray:
 
 
 def estimate_range_noise(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
-                         factors: np.ndarray, window: float) -> np.ndarray:
-    """Range noise sigma (B,) of each set from its residuals about a fitted cylinder, metres.
+                         factors: np.ndarray, window: float, weights: np.ndarray | None = None) -> np.ndarray:
+    """Range noise sigma (B,) of each set from its residuals about a fitted cylinder, metres; ``weights (B, M)``,
+    optional, the points' relative weights (both sums weighted).
 
     A point's radial residual has the variance ``sigma^2 |F_i^T n_i|^2`` (``factors (K, B, M, 3)``, unit-sigma
     square-root factors of its noise covariance, ``n_i`` the surface normal), and the set holds only points
@@ -684,6 +706,7 @@ def estimate_range_noise(points: np.ndarray, mask: np.ndarray, axis: np.ndarray,
     _, w, wa, rho, d = _cylinder_cost(P, m, a, np.nan_to_num(center), np.nan_to_num(radius), None, 1.0)
     normal = (w - wa[None] * a.T[:, :, None]) / rho[None]
     seen = sum(((np.moveaxis(f, -1, 0) * normal).sum(0)) ** 2 for f in factors) * m
+    m = m if weights is None else m * weights
     target = (d * d * m).sum(1)
     lo, hi = np.full(len(d), np.log(1e-4)), np.full(len(d), np.log(0.5))
     for _ in range(20):  # the truncated variance grows with sigma (20 halvings of log(5000): 1e-5 relative)
@@ -695,7 +718,8 @@ def estimate_range_noise(points: np.ndarray, mask: np.ndarray, axis: np.ndarray,
 
 
 def debias_cylinders(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, center: np.ndarray, radius: np.ndarray,
-                     factors: np.ndarray, noise_sigma: float | np.ndarray, iterations: int = DEBIAS_ITERATIONS):
+                     factors: np.ndarray, noise_sigma: float | np.ndarray, iterations: int = DEBIAS_ITERATIONS,
+                     weights: np.ndarray | None = None):
     """Remove the second-order bias of geometric cylinder fits under anisotropic (range) noise.
 
     The geometric fit solves ``sum_i d_i grad d_i = 0`` (``d_i`` the radial residual). With noise along a
@@ -709,9 +733,10 @@ def debias_cylinders(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, cen
     ``factors (K, B, M, 3)``: unit-sigma square-root factors of each point's noise covariance
     (``ray_noise_factors``, ``arc_noise_factors``); ``noise_sigma`` (m, scalar or (B,)). Returns
     ``axis, center, radius``; a set whose radius moves by more than 2 sigma (the iteration did not settle),
-    or whose sigma exceeds ``MAX_NOISE_RADIUS_RATIO`` r, keeps its input.
+    or whose sigma exceeds ``MAX_NOISE_RADIUS_RATIO`` r, keeps its input. ``weights (B, M)``, optional: the
+    points' relative weights, as in ``fit_cylinders_nls`` (the weighted score and its expectation).
     """
-    m = mask.astype(float)
+    m = _root_weights(mask, weights)
     P = np.moveaxis(np.where(mask[..., None], points, 0.0), -1, 0)
     a = np.nan_to_num(axis) + np.array([0.0, 0.0, 1e-12])
     a = a / np.linalg.norm(a, axis=1, keepdims=True)
@@ -735,7 +760,7 @@ def debias_cylinders(points: np.ndarray, mask: np.ndarray, axis: np.ndarray, cen
     return a * np.where(a[:, 2:3] < 0, -1.0, 1.0), c, r
 
 
-def _correct_range_noise(local, inliers, axis, center, radius, stats, eps, viewpoints, noise_sigma, min_gap_deg):
+def _correct_range_noise(local, inliers, axis, center, radius, stats, eps, viewpoints, noise_sigma, min_gap_deg, weights=None):
     """``debias_cylinders`` on the sets it applies to (all with ``viewpoints``, else the one-arc sets), with the
     noise estimated (``noise_sigma`` None) or given; returns axis, center, radius and the refreshed statistics."""
     if viewpoints is not None:
@@ -749,12 +774,13 @@ def _correct_range_noise(local, inliers, axis, center, radius, stats, eps, viewp
         return axis, center, radius, rms, radius_sigma, covariance
     pts, use, f = local[active], inliers[active], factors[:, active]
     sigma = noise_sigma
+    wts = None if weights is None else weights[active]
     if sigma is None:
-        sigma = estimate_range_noise(pts, use, axis[active], center[active], radius[active], f, eps)
-    a, c, r = debias_cylinders(pts, use, axis[active], center[active], radius[active], f, sigma)
+        sigma = estimate_range_noise(pts, use, axis[active], center[active], radius[active], f, eps, wts)
+    a, c, r = debias_cylinders(pts, use, axis[active], center[active], radius[active], f, sigma, weights=wts)
     axis[active], center[active], radius[active] = a, c, r
     rms[active], radius_sigma[active], covariance[active] = _cylinder_statistics(
-        np.moveaxis(np.where(use[..., None], pts, 0.0), -1, 0), use.astype(float), a, c, r)
+        np.moveaxis(np.where(use[..., None], pts, 0.0), -1, 0), _root_weights(use, wts), a, c, r)
     return axis, center, radius, rms, radius_sigma, covariance
 
 
@@ -823,6 +849,7 @@ def fit_cylinder_batch(
     viewpoints: np.ndarray | None = None,
     noise_sigma: float | None = None,
     min_gap_deg: float = 60.0,
+    weights: np.ndarray | None = None,
 ) -> CylinderBatch:
     """The paper's per-slice pipeline on B padded sub-slices ``points (B, M, 3)``.
 
@@ -843,9 +870,16 @@ def fit_cylinder_batch(
     noise along the rays: from ``viewpoints (B, M, 3)`` (each point's sensor
     position) when given, else on the one-arc sets (``arc_noise_factors`` with
     ``min_gap_deg``); ``noise_sigma`` (m) or, when None, the noise estimated
-    from the inliers (``estimate_range_noise``).
+    from the inliers (``estimate_range_noise``). ``weights (B, M)``, optional, > 0: each point's relative
+    weight (a map voxel's hit count: how many returns the one point stands for), which the algebraic circle,
+    C_NLS / C_NLSN and the noise correction weight the inliers by (normalised to mean 1 over each set);
+    RANSAC, the shell thickness, the roundness and the interior test count points.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
+    if weights is not None:
+        weights = np.where(mask, np.maximum(np.asarray(weights, float), 0.0), 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            weights = np.nan_to_num(weights * (mask.sum(axis=1) / weights.sum(axis=1))[:, None])
     B = len(points)
     n_points = mask.sum(axis=1)
     if axis_method == "A_N":
@@ -865,12 +899,15 @@ def fit_cylinder_batch(
     xy = np.where(mask[..., None], xy, 0.0)
 
     inliers = ransac_circles(xy, mask, eps, ransac_iterations, rng, max_radius=max_radius, score_mask=score_mask)
-    circle = fit_circles(xy, inliers, circle_method)
+    circle = fit_circles(xy, inliers, circle_method, weights)
     # one consensus refresh around the algebraic circle, then refit
     refreshed = (np.abs(circle_residuals(xy, np.nan_to_num(circle.center), np.nan_to_num(circle.radius))) < eps) & mask
-    use_refresh = circle.ok & (refreshed.sum(1) >= inliers.sum(1))
+    if weights is None:
+        use_refresh = circle.ok & (refreshed.sum(1) >= inliers.sum(1))
+    else:  # more weight, not more points: the window re-centred on the weighted circle
+        use_refresh = circle.ok & ((refreshed * weights).sum(1) >= (inliers * weights).sum(1))
     inliers = np.where(use_refresh[:, None], refreshed, inliers)
-    circle = fit_circles(xy, inliers, circle_method)
+    circle = fit_circles(xy, inliers, circle_method, weights)
     n_used = inliers.sum(axis=1)
     ok = circle.ok & (n_used >= min_points) & (n_points >= min_points)
 
@@ -896,6 +933,7 @@ def fit_cylinder_batch(
             normals=use_normals,
             normals_weight=normals_weight,
             iterations=nls_iterations,
+            weights=weights,
         )
         # consensus refresh in 3D: a tilted stem seen along a vertical first guess
         # keeps only a band of inliers, so re-select them around the cylinder and refit
@@ -904,6 +942,8 @@ def fit_cylinder_batch(
         dist = np.sqrt(np.maximum((w * w).sum(-1) - wa * wa, 0.0)) - radius[:, None]
         refreshed = (np.abs(dist) < eps) & mask
         grow = refreshed.sum(1) > 1.05 * n_used + 2
+        if weights is not None:  # RANSAC's window came from the unweighted points: re-centre it on the weighted cylinder
+            grow = (refreshed != inliers).any(axis=1) & (refreshed.sum(1) >= 0.5 * n_used)
         if np.any(grow):
             inliers = np.where(grow[:, None], refreshed, inliers)
             n_used = inliers.sum(axis=1)
@@ -916,12 +956,14 @@ def fit_cylinder_batch(
                 normals=use_normals,
                 normals_weight=normals_weight,
                 iterations=max(3, nls_iterations // 2),
+                weights=weights,
             )
         if noise_correction:
             # the range noise runs along the rays, not along the normals: remove the bias that leaves
             views = None if viewpoints is None else viewpoints - origin[:, None, :]
             axis, center3, radius, rms, radius_sigma, covariance = _correct_range_noise(
-                local, inliers, axis, center3, radius, (rms, radius_sigma, covariance), eps, views, noise_sigma, min_gap_deg)
+                local, inliers, axis, center3, radius, (rms, radius_sigma, covariance), eps, views, noise_sigma, min_gap_deg,
+                weights)
         center3 = center3 + origin
     ok = ok & np.isfinite(radius) & (radius > 0) & (radius <= max_radius) & np.isfinite(rms)
     # a trunk is opaque: a cylinder with many points well inside it is a crown's or a whorl's envelope
@@ -966,7 +1008,8 @@ def fit_cylinder_batch(
                                     nls_iterations=nls_iterations, normals_weight=normals_weight, min_points=min_points,
                                     max_radius=max_radius, rng=rng, score_mask=None if score_mask is None else score_mask[idx],
                                     noise_correction=noise_correction, viewpoints=None if viewpoints is None else viewpoints[idx],
-                                    noise_sigma=noise_sigma, min_gap_deg=min_gap_deg)
+                                    noise_sigma=noise_sigma, min_gap_deg=min_gap_deg,
+                                    weights=None if weights is None else weights[idx])
         # a restart leaning beyond max_tilt_deg is not kept: it would replace an upright cylinder that fit_slices then
         # rejects as too tilted (on smeared or doubled stems, a tilted cylinder through a thin slab explains more points)
         with np.errstate(invalid="ignore"):

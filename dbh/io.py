@@ -3,7 +3,9 @@
 * Maps: PLY and PCD (open3d), LAS and LAZ (laspy with lazrs), XYZ text
   (``.xyz``, ``.txt``, ``.csv``: the first three columns, whitespace or commas,
   ``#`` comments). Non-finite points are dropped and counted; an empty map is
-  an ``InputError``.
+  an ``InputError``. A binary PLY may carry a ``hits`` vertex property (treeslam's
+  map: how many returns each 2 cm voxel's one point stands for), read as the
+  points' fit weights (``MapCloud.weights``).
 * Boxes: CSV ``tree_id,xmin,ymin,zmin,xmax,ymax,zmax`` (metres, header line).
 * Trees: ``trees.csv``, one row per tree, columns in ``TREES_COLUMNS`` order,
   then any extra columns (e.g. ``landmark_id``, ``n_observations`` added by the
@@ -49,11 +51,52 @@ BOX_COLUMNS = ("tree_id", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
 
 @dataclass(frozen=True)
 class MapCloud:
-    """A map's finite points ``(N, 3)`` float64 metres and how many non-finite ones were dropped."""
+    """A map's finite points ``(N, 3)`` float64 metres and how many non-finite ones were dropped; ``weights (N,)``
+    the PLY's ``hits`` per point when it has them (the DBH fit weights by them), else None."""
 
     points: np.ndarray
     n_dropped: int
     path: Path
+    weights: np.ndarray | None = None
+
+
+PLY_HITS = "hits"
+"""The PLY vertex property holding each map point's hit count."""
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "int8": "i1", "uint8": "u1", "short": "i2", "ushort": "u2", "int16": "i2",
+              "uint16": "u2", "int": "i4", "uint": "u4", "int32": "i4", "uint32": "u4", "float": "f4", "float32": "f4",
+              "double": "f8", "float64": "f8"}
+
+
+def _ply_with_hits(path: Path) -> np.ndarray | None:
+    """The vertices of a binary little-endian PLY with a ``hits`` property as a structured array, else None
+    (other PLYs are open3d's to read)."""
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+        end = head.find(b"end_header\n")
+        if not head.startswith(b"ply") or end < 0:
+            return None
+        lines = head[:end].decode("ascii", "replace").splitlines()
+        if "format binary_little_endian 1.0" not in lines:
+            return None
+        n, fields, in_vertex = 0, [], False
+        for line in lines:
+            words = line.split()
+            if words[:1] == ["element"]:
+                if in_vertex:
+                    break  # only the vertex element (the first) is read
+                in_vertex, n = words[1] == "vertex", int(words[2])
+            elif words[:1] == ["property"] and in_vertex:
+                if words[1] == "list" or words[1] not in _PLY_TYPES:
+                    return None
+                fields.append((words[2], "<" + _PLY_TYPES[words[1]]))
+        names = [f[0] for f in fields]
+        if PLY_HITS not in names or not {"x", "y", "z"} <= set(names):
+            return None
+        fh.seek(end + len("end_header\n"))
+        vertices = np.fromfile(fh, dtype=np.dtype(fields), count=n)
+    if len(vertices) != n:
+        raise InputError(f"{path}: the PLY holds {len(vertices)} of its {n} vertices")
+    return vertices
 
 
 def read_map(path: str | Path) -> MapCloud:
@@ -66,8 +109,13 @@ def read_map(path: str | Path) -> MapCloud:
         raise InputError(f"{path}: unknown map format {suffix!r}; expected one of {', '.join(MAP_SUFFIXES)}")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: the file is empty")
+    weights = None
     try:
-        if suffix in (".ply", ".pcd"):
+        vertices = _ply_with_hits(path) if suffix == ".ply" else None
+        if vertices is not None:
+            points = np.column_stack([vertices[k].astype(float) for k in ("x", "y", "z")])
+            weights = vertices[PLY_HITS].astype(float)
+        elif suffix in (".ply", ".pcd"):
             import open3d as o3d
 
             cloud = o3d.io.read_point_cloud(str(path))
@@ -85,12 +133,15 @@ def read_map(path: str | Path) -> MapCloud:
         raise InputError(f"{path}: cannot read the map ({exc.__class__.__name__}: {exc})") from None
     points = np.asarray(points, float).reshape(-1, 3) if points.size else np.zeros((0, 3))
     finite = np.all(np.isfinite(points), axis=1)
+    if weights is not None:
+        finite &= np.isfinite(weights) & (weights > 0)
     n_dropped = int((~finite).sum())
     points = points[finite]
+    weights = None if weights is None else weights[finite]
     if len(points) == 0:
         extra = f" ({n_dropped} non-finite points dropped)" if n_dropped else ""
         raise InputError(f"{path}: the map holds no points{extra}")
-    return MapCloud(points, n_dropped, path)
+    return MapCloud(points, n_dropped, path, weights)
 
 
 def _read_xyz(path: Path) -> np.ndarray:
@@ -113,16 +164,28 @@ def _read_xyz(path: Path) -> np.ndarray:
     return np.array(rows, float).reshape(-1, 3)
 
 
-def write_map_ply(path: str | Path, points: np.ndarray) -> None:
-    """Write points (N, 3) as a binary PLY (float32 x, y, z), the architecture's map format."""
-    points = np.asarray(points, np.float32)
+def write_map_ply(path: str | Path, points: np.ndarray, hits: np.ndarray | None = None) -> None:
+    """Write points (N, 3) as a binary PLY (float32 x, y, z), the architecture's map format; with ``hits (N,)``
+    (each point's voxel hit count, 1..65535) also a ``ushort hits`` property, which open3d and other readers skip."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    extra = "" if hits is None else f"property ushort {PLY_HITS}\n"
     header = (
         "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n{extra}end_header\n"
     )
+    if hits is None:
+        body = points.astype("<f4").tobytes()
+    else:
+        hits = np.asarray(hits).reshape(-1)
+        if len(hits) != len(points):
+            raise InputError(f"{len(hits)} hit counts for {len(points)} points")
+        vertices = np.empty(len(points), np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), (PLY_HITS, "<u2")]))
+        vertices["x"], vertices["y"], vertices["z"] = points.T
+        vertices[PLY_HITS] = np.clip(hits, 1, np.iinfo(np.uint16).max)
+        body = vertices.tobytes()
     with open(path, "wb") as fh:
         fh.write(header.encode("ascii"))
-        fh.write(points.astype("<f4").tobytes())
+        fh.write(body)
 
 
 def _csv_rows(path: str | Path, required: tuple[str, ...], what: str) -> tuple[Path, list[str], list[tuple[int, list[str]]]]:

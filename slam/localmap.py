@@ -9,6 +9,7 @@ is graph mode's coverage map: which 2 cm voxels are mapped (one bit each), so
 that each scan keeps only its new voxels for the rebuild from optimised poses;
 with ``revisit_s`` a 16 cm block unseen for that long is mapped afresh on its
 next pass (two passes per block at most), so a revisit keeps its own sampling.
+Both maps count the points that fell in each voxel: the weight the DBH fit gives its one point.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ TILE_SHIFT = 8
 _TILE_BITS = _KEY_BITS - TILE_SHIFT
 _LOCAL_BITS = 3 * TILE_SHIFT
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
+_MAX_HITS = np.iinfo(np.uint16).max
 
 
 def _pack(idx: np.ndarray) -> np.ndarray:
@@ -65,13 +67,14 @@ class VoxelMap:
     once it holds ``max(merge_every_points, tile size)`` points. A merge costs what the tile holds and
     comes only after as many new points, so the amortised cost per inserted point stays constant as the
     map grows with the area for hours, and the queue never holds more than the tile (or 20k points).
+    Every voxel also counts the points that fell in it (``hits``, uint16, saturating): what its one point stands for.
     """
 
     def __init__(self, voxel: float, merge_every_points: int = 20_000) -> None:
         self.voxel = voxel
         self.merge_every_points = merge_every_points
-        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # tile -> (sorted int32 voxel keys inside it, points)
-        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._tiles: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # tile -> (sorted int32 voxel keys, points, hits)
+        self._pending: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
         self._pending_count: dict[int, int] = {}
 
     def insert(self, points_world: np.ndarray) -> np.ndarray:
@@ -88,22 +91,25 @@ class VoxelMap:
         order = np.argsort(keys)  # one (SIMD) sort: grouped by tile, then by voxel
         keys = keys[order]
         first = np.r_[True, keys[1:] != keys[:-1]]  # any one point per voxel within a scan
+        counts = np.diff(np.r_[np.flatnonzero(first), len(keys)]).astype(np.int64)
         keys, order = keys[first], order[first]
         tiles = keys >> _LOCAL_BITS
         local = (keys & ((1 << _LOCAL_BITS) - 1)).astype(np.int32)  # within a tile 24 bits say which voxel
         bounds = np.flatnonzero(tiles[1:] != tiles[:-1]) + 1
         for start, stop in zip(np.r_[0, bounds].tolist(), np.r_[bounds, len(tiles)].tolist()):  # a few dozen tiles per scan
             tile = int(tiles[start])
-            tile_keys, tile_order = local[start:stop], order[start:stop]
+            tile_keys, tile_order, tile_counts = local[start:stop], order[start:stop], counts[start:stop]
             held = self._tiles.get(tile)
-            if held is not None:  # voxels the tile holds keep their first point
-                pos = np.searchsorted(held[0], tile_keys)
-                fresh = held[0][np.minimum(pos, len(held[0]) - 1)] != tile_keys
-                tile_keys, tile_order = tile_keys[fresh], tile_order[fresh]
+            if held is not None:  # voxels the tile holds keep their first point and count the new ones
+                pos = np.minimum(np.searchsorted(held[0], tile_keys), len(held[0]) - 1)
+                fresh = held[0][pos] != tile_keys
+                seen = pos[~fresh]
+                held[2][seen] = np.minimum(held[2][seen] + tile_counts[~fresh], _MAX_HITS)
+                tile_keys, tile_order, tile_counts = tile_keys[fresh], tile_order[fresh], tile_counts[fresh]
             if len(tile_keys) == 0:
                 continue
             fresh_mask[tile_order] = True
-            self._pending.setdefault(tile, []).append((tile_keys, points_world[tile_order]))
+            self._pending.setdefault(tile, []).append((tile_keys, points_world[tile_order], tile_counts))
             count = self._pending_count.get(tile, 0) + len(tile_keys)
             self._pending_count[tile] = count
             if count >= max(self.merge_every_points, 0 if held is None else len(held[0])):
@@ -117,16 +123,19 @@ class VoxelMap:
         if not batches:
             return
         if len(batches) == 1:
-            new_keys, new_points = batches[0]
-        else:
-            new_keys, first = np.unique(np.concatenate([b[0] for b in batches]), return_index=True)  # earliest batch wins
+            new_keys, new_points, new_hits = batches[0]
+        else:  # earliest batch's point wins, the counts add up
+            new_keys, first, inverse = np.unique(np.concatenate([b[0] for b in batches]), return_index=True, return_inverse=True)
             new_points = np.concatenate([b[1] for b in batches])[first]
+            new_hits = np.bincount(inverse, np.concatenate([b[2] for b in batches]), len(new_keys))
+        new_hits = np.minimum(new_hits, _MAX_HITS).astype(np.uint16)
         held = self._tiles.get(tile)
         if held is None:
-            self._tiles[tile] = (new_keys, new_points)
+            self._tiles[tile] = (new_keys, new_points, new_hits)
             return
         pos = np.searchsorted(held[0], new_keys)  # both sorted: one linear insertion keeps the tile sorted
-        self._tiles[tile] = (np.insert(held[0], pos, new_keys), np.insert(held[1], pos, new_points, axis=0))
+        self._tiles[tile] = (np.insert(held[0], pos, new_keys), np.insert(held[1], pos, new_points, axis=0),
+                             np.insert(held[2], pos, new_hits))
 
     def _merge_all(self) -> None:
         for tile in list(self._pending):
@@ -139,24 +148,31 @@ class VoxelMap:
             return np.zeros((0, 3), np.float32)
         return np.concatenate([self._tiles[t][1] for t in sorted(self._tiles)])
 
+    def hits(self) -> np.ndarray:
+        """Per point of ``points()`` (M,) uint16: how many inserted points fell in its voxel."""
+        self._merge_all()
+        if not self._tiles:
+            return np.zeros(0, np.uint16)
+        return np.concatenate([self._tiles[t][2] for t in sorted(self._tiles)])
+
     def crop(self, center: np.ndarray, radius: float) -> None:
         """Drop every point farther than ``radius`` (m, horizontally) from ``center``."""
         self._merge_all()
-        for tile, (keys, points) in list(self._tiles.items()):
+        for tile, (keys, points, hits) in list(self._tiles.items()):
             keep = np.linalg.norm(points[:, :2] - np.asarray(center, float)[:2], axis=1) <= radius
             if not keep.any():
                 del self._tiles[tile]
             elif not keep.all():
-                self._tiles[tile] = (keys[keep], points[keep])
+                self._tiles[tile] = (keys[keep], points[keep], hits[keep])
 
     def __len__(self) -> int:
         self._merge_all()
-        return sum(len(k) for k, _ in self._tiles.values())
+        return sum(len(tile[0]) for tile in self._tiles.values())
 
     @property
     def nbytes(self) -> int:
-        merged = sum(k.nbytes + p.nbytes for k, p in self._tiles.values())
-        return int(merged + 20 * sum(self._pending_count.values()))
+        merged = sum(k.nbytes + p.nbytes + h.nbytes for k, p, h in self._tiles.values())
+        return int(merged + 28 * sum(self._pending_count.values()))
 
 
 #: A ``VoxelSet`` block is 2**BLOCK_SHIFT voxels a side (8 x 2 cm = 16 cm), one bit per voxel (64 bytes).
@@ -164,6 +180,8 @@ BLOCK_SHIFT = 3
 _BLOCK_AXIS_BITS = _KEY_BITS - BLOCK_SHIFT
 _LOCAL_VOXEL_BITS = 3 * BLOCK_SHIFT
 _BLOCK_BYTES = (1 << _LOCAL_VOXEL_BITS) // 8
+SET_MAX_HITS = 255
+"""A ``VoxelSet`` voxel's hits saturate here (a 2 cm voxel of the young loop gets 89 at most, 23 at the 99th percentile)."""
 
 
 def _grown(buffer: np.ndarray, size: int) -> np.ndarray:
@@ -183,7 +201,7 @@ class VoxelSet:
     batch's voxel keys plus vectorised gathers (no per-tile Python loop, no merge, no rehash) and one
     insertion of the new block keys into the sorted index (a memmove of 16 bytes per block held).
     Memory: 64 bytes per touched block plus 24 bytes of key and id, 2-3 bytes per voxel on a 2 cm
-    forest map (``VoxelMap``: 16).
+    forest map (``VoxelMap``: 16), and the hits below.
 
     Passes (``revisit_s``, seconds, else never): every block keeps the stamp of the last insert that touched it
     and its pass count (9 bytes). A block no insert touched for more than ``revisit_s`` starts a new pass when it
@@ -191,6 +209,12 @@ class VoxelSet:
     such block, no extra sort); a block seen ``max_passes`` times is closed (a later pass reports nothing new in
     it). A block in view stays in its pass however long, so a stop adds nothing, and the voxels reported stay
     bounded by ``max_passes`` times the area.
+
+    Hits: every voxel counts the points that fell in it during its block's pass (uint8, saturating at
+    ``SET_MAX_HITS``; 512 bytes per block and pass, about 16 bytes per voxel on a 2 cm forest map), so the one
+    point a map keeps per voxel can stand for the returns the thinning dropped (``insert(with_slots=True)`` gives
+    each voxel's slot, ``hits(slots)`` its count). A new pass of a block takes a
+    new row, so the earlier pass's counts stay with its points; a closed block counts nothing more.
     """
 
     def __init__(self, voxel: float, revisit_s: float | None = None, max_passes: int = 2) -> None:
@@ -203,6 +227,7 @@ class VoxelSet:
         self._bits = np.zeros(4096 * _BLOCK_BYTES, np.uint8)
         self._seen_at = np.full(4096, -np.inf)  # per block id: stamp (s) of the last insert that touched it
         self._passes = np.zeros(4096, np.uint8)  # per block id: passes begun (at most max_passes + 1)
+        self._hits = np.zeros(4096 << _LOCAL_VOXEL_BITS, np.uint8)  # per block id and voxel: points in its pass
         self._n_blocks = 0
         self._count = 0
 
@@ -231,40 +256,53 @@ class VoxelSet:
         rows[known] = self._block_ids[pos[known]]
         new = block_keys[~known]
         if len(new):
-            ids = np.arange(self._n_blocks, self._n_blocks + len(new))
-            self._bits = _grown(self._bits, (self._n_blocks + len(new)) * _BLOCK_BYTES)
-            self._keys_by_id = _grown(self._keys_by_id, self._n_blocks + len(new))
-            self._keys_by_id[ids] = new
-            self._seen_at = _grown(self._seen_at, self._n_blocks + len(new))
-            self._seen_at[ids] = -np.inf
-            self._passes = _grown(self._passes, self._n_blocks + len(new))
+            ids = self._new_rows(new)
             # one linear insertion per scan (a memmove of 16 bytes per block held: 1.6 MB at 4.7 M voxels)
             self._block_keys = np.insert(self._block_keys, pos[~known], new)
             self._block_ids = np.insert(self._block_ids, pos[~known], ids)
-            self._n_blocks += len(new)
             rows[~known] = ids
         return rows
 
-    def insert(self, points_world: np.ndarray, stamp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Mark the voxels of world points (N,3) seen at ``stamp`` (s; needed with ``revisit_s``) as seen.
+    def _new_rows(self, keys: np.ndarray) -> np.ndarray:
+        """Ids of fresh rows (zero bits and hits, never seen) for the block ``keys``; the index is the caller's."""
+        ids = np.arange(self._n_blocks, self._n_blocks + len(keys))
+        n = self._n_blocks + len(keys)
+        self._bits = _grown(self._bits, n * _BLOCK_BYTES)
+        self._hits = _grown(self._hits, n << _LOCAL_VOXEL_BITS)
+        self._keys_by_id = _grown(self._keys_by_id, n)
+        self._keys_by_id[ids] = keys
+        self._seen_at = _grown(self._seen_at, n)
+        self._seen_at[ids] = -np.inf
+        self._passes = _grown(self._passes, n)
+        self._n_blocks = n
+        return ids
+
+    def insert(self, points_world: np.ndarray, stamp: float | None = None, with_slots: bool = False):
+        """Mark the voxels of world points (N,3) seen at ``stamp`` (s; needed with ``revisit_s``) as seen, and count
+        their points (a closed block's are not counted).
 
         Returns ``(first, fresh)``: ``first`` (M,) the index of the first point of each voxel of the batch,
         in input order (a voxel downsample of the batch), and ``fresh`` (M,) bool, True for the voxels the
         set did not hold before: each new voxel is reported exactly once (once per pass of its block with
-        ``revisit_s``, on its first ``max_passes`` passes)."""
+        ``revisit_s``, on its first ``max_passes`` passes). ``with_slots`` adds ``slots`` (M,) int64: where each
+        voxel's hits of this pass are counted (``hits``)."""
         if len(points_world) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, bool)
+            empty = (np.zeros(0, np.int64), np.zeros(0, bool))
+            return (*empty, np.zeros(0, np.int64)) if with_slots else empty
         keys = self._voxel_keys(np.asarray(points_world))
         order = np.argsort(keys)  # one (SIMD) sort: grouped by block, then by voxel
         keys = keys[order]
         starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
         first = np.minimum.reduceat(order, starts)  # the first point of each voxel, as voxel_downsample keeps
+        n_points = np.diff(np.r_[starts, len(keys)])
         keys = keys[starts]
         block = keys >> _LOCAL_VOXEL_BITS
         new_block = np.r_[True, block[1:] != block[:-1]]
         block_of_voxel = np.cumsum(new_block) - 1
         block_rows = self._block_rows(block[new_block])
-        closed = self._begin_passes(block_rows, stamp) if self.revisit_s is not None else None
+        closed = None
+        if self.revisit_s is not None:
+            block_rows, closed = self._begin_passes(block[new_block], block_rows, stamp)
         rows = block_rows[block_of_voxel]
         local = keys & ((1 << _LOCAL_VOXEL_BITS) - 1)
         byte = rows * _BLOCK_BYTES + (local >> 3)
@@ -277,17 +315,29 @@ class VoxelSet:
             group = np.flatnonzero(np.r_[True, byte_f[1:] != byte_f[:-1]])
             self._bits[byte_f[group]] |= np.bitwise_or.reduceat(bit_f, group)
             self._count += int(fresh.sum())
+        slots = (rows << _LOCAL_VOXEL_BITS) | local
+        counted = slots if closed is None or not closed.any() else slots[~closed[block_of_voxel]]
+        added = n_points if closed is None or not closed.any() else n_points[~closed[block_of_voxel]]
+        self._hits[counted] = np.minimum(self._hits[counted] + added, SET_MAX_HITS)  # one slot per voxel of the batch
         picked = np.zeros(len(order), bool)  # back to input order without a second sort
         picked[first] = True
         is_fresh = np.zeros(len(order), bool)
         is_fresh[first[fresh]] = True
+        if with_slots:
+            slot_at = np.zeros(len(order), np.int64)
+            slot_at[first] = slots
         first = np.flatnonzero(picked)
-        return first, is_fresh[first]
+        return (first, is_fresh[first], slot_at[first]) if with_slots else (first, is_fresh[first])
 
-    def _begin_passes(self, block_rows: np.ndarray, stamp: float | None) -> np.ndarray:
-        """Per block of a batch (rows of unique blocks): start a new pass where no insert touched it for more than
-        ``revisit_s`` (clear its bits: its voxels are new again), mark all of them seen at ``stamp`` (s); returns
-        which are closed (bool, seen on more than ``max_passes`` passes: nothing in them is new)."""
+    def hits(self, slots: np.ndarray) -> np.ndarray:
+        """The points counted (uint8, 1..``SET_MAX_HITS``) in the voxels of ``slots`` (from ``insert(with_slots=True)``) in their pass."""
+        return self._hits[np.asarray(slots, np.int64)]
+
+    def _begin_passes(self, block_keys: np.ndarray, block_rows: np.ndarray, stamp: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per block of a batch (sorted unique keys and their rows): start a new pass where no insert touched it for
+        more than ``revisit_s`` (a new row: its voxels are new again, the old row keeps its hits and loses its bits),
+        mark all of them seen at ``stamp`` (s); returns the rows and which are closed (bool, seen on more than
+        ``max_passes`` passes: nothing in them is new)."""
         if stamp is None:
             raise ValueError("VoxelSet.insert needs the batch's stamp when revisit_s is set")
         stale = float(stamp) - self._seen_at[block_rows] > self.revisit_s  # a block never seen: -inf, stale
@@ -296,12 +346,19 @@ class VoxelSet:
             begun = block_rows[stale]
             passes = np.minimum(self._passes[begun] + 1, self.max_passes + 1).astype(np.uint8)
             self._passes[begun] = passes
-            reopened = begun[(passes > 1) & (passes <= self.max_passes)]  # a new block's bits are zero already
-            if len(reopened):
+            again = np.flatnonzero(stale)[(passes > 1) & (passes <= self.max_passes)]  # a new block's row is fresh
+            if len(again):
+                old = block_rows[again]
                 blocks = self._bits.reshape(-1, _BLOCK_BYTES)  # a view: the buffer is a whole number of blocks
-                self._count -= int(np.bitwise_count(blocks[reopened]).sum(dtype=np.int64))
-                blocks[reopened] = 0
-        return self._passes[block_rows] > self.max_passes
+                self._count -= int(np.bitwise_count(blocks[old]).sum(dtype=np.int64))
+                blocks[old] = 0
+                ids = self._new_rows(block_keys[again])
+                self._seen_at[ids], self._passes[ids] = stamp, self._passes[old]
+                self._keys_by_id[old] = -1  # the earlier pass's row: its hits only
+                self._block_ids[np.searchsorted(self._block_keys, block_keys[again])] = ids
+                block_rows = block_rows.copy()
+                block_rows[again] = ids
+        return block_rows, self._passes[block_rows] > self.max_passes
 
     def points(self) -> np.ndarray:
         """The centre of every voxel held (in its block's current pass), float32 (M,3) (the set keeps no points)."""
@@ -321,7 +378,8 @@ class VoxelSet:
         return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
     def state(self) -> dict:
-        """Plain data to resume from (the block keys in id order, their bits, last stamps and pass counts; 81 bytes per block)."""
+        """Plain data to resume from (the block keys in id order, their bits, last stamps and pass counts; 81 bytes per
+        block; not the hits, which a set restored from it counts afresh)."""
         n = self._n_blocks
         return {"voxel": self.voxel, "keys_by_id": self._keys_by_id[:n].copy(), "bits": self._bits[: n * _BLOCK_BYTES].copy(),
                 "seen_at": self._seen_at[:n].copy(), "passes": self._passes[:n].copy()}
@@ -341,7 +399,9 @@ class VoxelSet:
         out._seen_at[: len(keys)] = state.get("seen_at", -np.inf)
         out._passes = _grown(out._passes, len(keys))
         out._passes[: len(keys)] = state.get("passes", 1)
-        order = np.argsort(keys)
+        out._hits = _grown(out._hits, len(keys) << _LOCAL_VOXEL_BITS)  # hits are not saved: they start again at 0
+        live = np.flatnonzero(keys >= 0)  # an earlier pass's row (key -1) is in no block's index
+        order = live[np.argsort(keys[live])]
         out._block_keys, out._block_ids = keys[order], order.astype(np.int64)
         out._count = int(np.bitwise_count(out._bits).sum(dtype=np.int64))
         return out
@@ -352,7 +412,7 @@ class VoxelSet:
     @property
     def nbytes(self) -> int:
         return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes
-                   + self._seen_at.nbytes + self._passes.nbytes)
+                   + self._seen_at.nbytes + self._passes.nbytes + self._hits.nbytes)
 
 
 class LocalMap:

@@ -44,7 +44,7 @@ def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None
     """Write trajectory.tum, map.ply, trees.csv, config.yaml and summary.json into ``out`` (which exists)."""
     out = Path(out)
     write_tum(out / "trajectory.tum", result.stamps, result.poses)
-    write_map_ply(out / "map.ply", result.map_points)
+    write_map_ply(out / "map.ply", result.map_points, result.map_hits)
     write_trees_csv(out / "trees.csv", result)
     dump_config(config, out)
     summary = {"complete": bool(result.complete), "mode": config.slam.mode, **{k: v for k, v in result.stats.items()}}

@@ -66,6 +66,9 @@ class MapResult:
     complete: bool = True
     tree_estimates: list = field(default_factory=list)
     """The DBH library's full per-tree results (``dbh.estimate.TreeDbh``), what ``trees.csv`` holds."""
+    map_hits: np.ndarray | None = None
+    """Per map point (M,) unsigned ints, the points of its 2 cm voxel's pass it stands for (what the DBH fit weights by),
+    or None when unknown (a run resumed from a checkpoint, which keeps no hits)."""
 
 
 @dataclass
@@ -115,6 +118,9 @@ class Pipeline:
         16 cm block (a pass ends when no scan saw the block for ``map_revisit_s``; two per block at most), so each
         pass over a stem keeps its own sampling, a stop adds next to nothing and their total follows the mapped area
         (twice at most), not the drive time."""
+        self._cloud_slots: list[np.ndarray] | None = []
+        """Graph mode, per cloud of ``_clouds``: each point's slot in ``self.map``'s hit counts (``VoxelSet.hits``);
+        None once unknown (after a restore: checkpoints keep no hits)."""
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -185,11 +191,14 @@ class Pipeline:
         times = np.asarray(msg.times, np.float32).reshape(-1)
         if len(times) != len(points):
             times = np.zeros(len(points), np.float32)
-        ranges = np.linalg.norm(points, axis=1)
+        x, y, z = points.T
+        ranges = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm(points, axis=1) bit for bit, in a seventh of the time
         keep = np.isfinite(ranges) & (ranges >= slam.min_range) & (ranges <= slam.max_range)
-        if int(keep.sum()) < slam.min_points:
+        n_keep = int(np.count_nonzero(keep))
+        if n_keep < slam.min_points:
             return self._skip(stamp, "empty_scan" if len(points) == 0 else "too_few_points")
-        points, times, ranges = points[keep], times[keep], ranges[keep]
+        if n_keep < len(points):  # np.compress: a boolean row index costs several times more
+            points, times, ranges = np.compress(keep, points, axis=0), np.compress(keep, times), np.compress(keep, ranges)
 
         max_jump_m = None  # the config's, unless an input gap makes the guess looser
         if self._T_prev is None:
@@ -238,7 +247,7 @@ class Pipeline:
             self.local_map.insert(transform_points(T, source_points), T[:3, 3])
             clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
-                detection_cloud = self._map_scan(stamp, T, cloud_base[ranges <= slam.map_max_range])
+                detection_cloud = self._map_scan(stamp, T, np.compress(ranges <= slam.map_max_range, cloud_base, axis=0))
                 clock = self._lap("map", clock)
         if self._T_prev is not None:
             self.motion.set_constant_velocity(invert_se3(self._T_prev) @ T, stamp - self._t_prev)
@@ -265,10 +274,12 @@ class Pipeline:
         if not self._keep_clouds:
             self.map.insert(placed)
             return None
-        first, fresh = self.map.insert(placed, stamp)
+        first, fresh, slots = self.map.insert(placed, stamp, with_slots=True)
         detection_cloud = near[first]
         if fresh.any():
             self._clouds.append((stamp, detection_cloud[fresh]))
+            if self._cloud_slots is not None:
+                self._cloud_slots.append(slots[fresh])
         return detection_cloud
 
     def _empty_map(self) -> VoxelMap | VoxelSet:
@@ -331,6 +342,7 @@ class Pipeline:
             self.map = self._empty_map()
             self.map.insert(state.map_points)
         self._clouds = list(state.clouds)
+        self._cloud_slots = None  # the checkpoint keeps no hits: the map's DBH goes unweighted
         self._trees = list(state.trees)
         self._consecutive_fallbacks = int(state.consecutive_fallbacks)
 
@@ -349,6 +361,19 @@ class Pipeline:
         out.update({f"time_{k}_s": round(float(v), 4) for k, v in self.timings.items()})
         out.update({k: v for k, v in self.backend.stats().items()})
         return out
+
+    def map_hits(self, poses_by_stamp: dict[float, np.ndarray] | None = None) -> np.ndarray | None:
+        """Per point of ``map_points(poses_by_stamp)`` (M,) unsigned ints: how many points of the scans fell in its 2 cm voxel
+        (in its block's pass, graph mode; placed with the front end's poses), or None when unknown (after a restore)."""
+        if not self._keep_clouds:
+            return self.map.hits()
+        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+            return None
+        if poses_by_stamp is None:
+            poses_by_stamp = {float(s): True for s in self.backend.trajectory()[0]}
+        hits = [self.map.hits(slots) for (stamp, _), slots in zip(self._clouds, self._cloud_slots)
+                if poses_by_stamp.get(stamp) is not None]
+        return np.concatenate(hits) if hits else np.zeros(0, np.uint16)
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
@@ -376,14 +401,18 @@ class Pipeline:
         """Final trajectory, map (rebuilt from the final poses) and the DBH library's trees on it."""
         from slam.trees import trees_on_map
 
+        if hasattr(self.backend, "smooth"):  # graph mode: one batch over the whole graph if states left its window
+            self.backend.smooth()
         stamps, poses = self.backend.trajectory()
-        map_points = self.map_points({float(s): p for s, p in zip(stamps, poses)}, on_progress)
+        by_stamp = {float(s): p for s, p in zip(stamps, poses)}
+        map_points = self.map_points(by_stamp, on_progress)
+        map_hits = self.map_hits(by_stamp)
         trees: list[TreeRecord] = []
         estimates: list = []
         if estimate_trees and len(map_points):
-            trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees())
+            trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees(), weights=map_hits)
         self._trees = trees
         stats = self.stats()
         stats["map_points"] = int(len(map_points))
         stats["trees"] = len(trees)
-        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete, estimates)
+        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete, estimates, map_hits)

@@ -54,11 +54,12 @@ def map_trees(map_points: np.ndarray, config) -> tuple:
 
 
 def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | None = None, *, ground=None,
-                 boxes=None, viewpoints: np.ndarray | None = None) -> tuple[list[TreeRecord], list]:
+                 boxes=None, viewpoints: np.ndarray | None = None, weights: np.ndarray | None = None) -> tuple[list[TreeRecord], list]:
     """DBH library results on the map: ground model, automatic trunk detection, the default DBH method.
 
     ``ground`` and ``boxes`` (from ``map_trees``) are computed when not given; ``viewpoints (N, 3)``, optional,
-    each map point's sensor position (m), for the fit's range-noise model (``dbh.estimate.estimate_trees``).
+    each map point's sensor position (m), for the fit's range-noise model (``dbh.estimate.estimate_trees``);
+    ``weights (N,)``, optional, each map point's hit count (``Pipeline.map_hits``), which the fit weights by.
     Returns the trees as ``TreeRecord`` (what the service publishes) and as the library's ``TreeDbh``
     (what ``trees.csv`` holds), both with the landmark ids (graph mode) where a landmark matches.
     """
@@ -71,7 +72,7 @@ def trees_on_map(map_points: np.ndarray, config, landmarks: list[TreeRecord] | N
         ground, boxes = map_trees(points, config)
     if not boxes:
         return [], []
-    estimates = estimate_trees(points, boxes, ground, config.dbh, viewpoints=viewpoints)
+    estimates = estimate_trees(points, boxes, ground, config.dbh, viewpoints=viewpoints, weights=weights)
     records = [TreeRecord(int(e.tree_id), float(e.x), float(e.y), float(e.z_ground), float(e.dbh_m), float(e.dbh_sigma_m), str(e.status)) for e in estimates]
     records = keep_landmark_ids(records, landmarks or [])
     estimates = [replace(e, tree_id=r.tree_id, extra={**e.extra, "n_observations": r.n_observations}) for e, r in zip(estimates, records)]

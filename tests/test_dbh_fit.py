@@ -269,3 +269,34 @@ def test_range_noise_is_estimated_from_residuals_truncated_at_eps(rng):
                                  factors, 0.02)
     assert np.median(sigma) == pytest.approx(0.02, rel=0.1)
     assert np.sqrt(np.mean(radial[kept] ** 2)) < 0.7 * 0.02  # the truncated residuals alone would say much less
+
+
+@pytest.mark.parametrize("method", ["hyper", "pratt", "taubin"])
+def test_integer_weights_fit_the_circle_of_the_replicated_points(rng, method):
+    """A point of weight k counts as k points: the weighted algebraic fit equals the fit on the points repeated."""
+    xy = random_arc(rng, 60, 2.5, 0.12, np.array([0.3, -0.2]), 0.01)
+    weights = rng.integers(1, 6, len(xy)).astype(float)
+    weighted = fit_circles(xy[None], None, method, weights[None])
+    repeated = fit_circles(np.repeat(xy, weights.astype(int), axis=0)[None], None, method)
+    unweighted = fit_circles(xy[None], None, method)
+    np.testing.assert_allclose(weighted.center, repeated.center, atol=1e-10)
+    np.testing.assert_allclose(weighted.radius, repeated.radius, atol=1e-10)
+    assert abs(weighted.radius[0] - unweighted.radius[0]) > 1e-5  # the weights do change the fit
+    ones = fit_circles(xy[None], None, method, np.ones((1, len(xy))))
+    np.testing.assert_allclose(ones.radius, unweighted.radius, atol=1e-12)
+
+
+def test_integer_weights_fit_the_cylinder_of_the_replicated_points(rng):
+    """The weighted C_NLS cylinder (and its covariance) equals the one fitted to the points repeated by their weights."""
+    from dbh.fit import fit_cylinders_nls
+
+    theta = rng.uniform(0, 2.0, 300)
+    points = np.column_stack([0.15 * np.cos(theta), 0.15 * np.sin(theta), rng.uniform(-0.3, 0.3, 300)])
+    points += rng.normal(0, 0.01, points.shape)
+    weights = rng.integers(1, 5, len(points)).astype(float)
+    start = (np.array([[0.02, 0.0, 1.0]]), np.array([[0.01, 0.01, 0.0]]), np.array([0.13]))
+    weighted = fit_cylinders_nls(points[None], np.ones((1, len(points)), bool), *start, iterations=30, weights=weights[None])
+    many = np.repeat(points, weights.astype(int), axis=0)
+    repeated = fit_cylinders_nls(many[None], np.ones((1, len(many)), bool), *start, iterations=30)
+    for a, b in zip(weighted, repeated):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)

@@ -220,3 +220,26 @@ def test_a_tree_keeps_its_id_when_a_neighbour_comes_first():
     found = [record(0, 0.4, 0.0), record(1, 0.05, 0.0), record(2, 5.1, 0.0)]
     ids = [t.tree_id for t in keep_landmark_ids(found, published)]
     assert ids == [8, 1, 7]
+
+
+def test_a_ply_maps_hit_counts_round_trip_and_weight_the_cli_dbh(tmp_path, small_forest):
+    """``write_map_ply(hits=)`` adds a ``hits`` property: ``read_map`` returns it as weights (open3d still reads the
+    points), a PLY without it reads with no weights, and ``treeslam dbh`` fits with them."""
+    import open3d as o3d
+
+    points, trees = small_forest
+    hits = np.random.default_rng(2).integers(1, 300, len(points))
+    write_map_ply(tmp_path / "hits.ply", points, hits)
+    cloud = read_map(tmp_path / "hits.ply")
+    np.testing.assert_array_equal(cloud.weights, hits)
+    np.testing.assert_allclose(cloud.points, np.asarray(points, np.float32), atol=0)
+    np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(tmp_path / "hits.ply")).points), cloud.points)
+    write_map_ply(tmp_path / "plain.ply", points)
+    assert read_map(tmp_path / "plain.ply").weights is None
+    write_boxes(tmp_path / "boxes.csv", boxes_for(trees))
+    for name in ("hits", "plain"):
+        assert run_cli(["dbh", "--map", str(tmp_path / f"{name}.ply"), "--boxes", str(tmp_path / "boxes.csv"),
+                        "--out", str(tmp_path / f"{name}.csv"), "-q"]) == 0
+    weighted, plain = (np.array(read_trees_csv(tmp_path / f"{n}.csv")["dbh_m"], float) for n in ("hits", "plain"))
+    truth = np.array([t.dbh_m for t in trees])
+    assert np.all(np.abs(weighted - truth) < 0.02) and not np.allclose(weighted, plain)  # random weights: other fits

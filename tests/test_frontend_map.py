@@ -5,6 +5,7 @@ from __future__ import annotations
 import pickle
 
 import numpy as np
+import pytest
 
 from slam.localmap import VoxelMap, VoxelSet, voxel_downsample, voxel_keys
 
@@ -192,3 +193,92 @@ def test_graph_map_keeps_both_passes_of_a_stem_after_the_pose_correction():
     third = third[np.isin(voxel_keys(third_placed, 0.02), voxel_keys(_in_blocks_of(third_placed, placed[1], 0.02), 0.02))]
     pipeline._map_scan(300.0, passes[1][1], third)
     assert len(pipeline._clouds) == 2 and sum(len(c) for _, c in pipeline._clouds) == sum(voxels)
+
+
+def _voxel_counts(points: np.ndarray, voxel: float) -> dict:
+    keys, counts = np.unique(voxel_keys(points, voxel), return_counts=True)
+    return dict(zip(keys.tolist(), counts.tolist()))
+
+
+def test_voxel_map_counts_every_point_of_every_voxel_across_inserts_and_merges():
+    """Each kept point's hit count is the number of inserted points in its voxel (queued, merged and cropped tiles)."""
+    rng = np.random.default_rng(3)
+    vm = VoxelMap(0.05, merge_every_points=500)
+    scans = [rng.normal(0, 0.4, (3000, 3)).astype(np.float32) for _ in range(6)]
+    for scan in scans:
+        vm.insert(scan)
+    expected = _voxel_counts(np.concatenate(scans), 0.05)
+    points, hits = vm.points(), vm.hits()
+    assert len(hits) == len(points) == len(expected) and hits.min() >= 1
+    assert [expected[k] for k in voxel_keys(points, 0.05).tolist()] == hits.tolist()
+    vm.crop(np.zeros(3), 0.5)
+    points, hits = vm.points(), vm.hits()
+    assert [expected[k] for k in voxel_keys(points, 0.05).tolist()] == hits.tolist()
+
+
+def test_voxel_set_counts_hits_per_pass_of_a_block():
+    """A voxel's hits are the points of its block's pass: a second pass counts apart and keeps the first pass's count;
+    a closed block (a third pass) counts nothing."""
+    vs = VoxelSet(0.02, revisit_s=30.0)
+    rng = np.random.default_rng(5)
+    patch = rng.uniform(0.0, 0.16, (400, 3))  # inside one 16 cm block
+    first, fresh, slots = vs.insert(patch, 0.0, with_slots=True)
+    assert fresh.all()
+    counts = _voxel_counts(patch, 0.02)
+    np.testing.assert_array_equal(vs.hits(slots), [counts[k] for k in voxel_keys(patch[first], 0.02).tolist()])
+    vs.insert(patch, 1.0)  # the same pass: every voxel counted twice
+    np.testing.assert_array_equal(vs.hits(slots), 2 * vs.hits(slots) // 2)
+    assert (vs.hits(slots) == [2 * counts[k] for k in voxel_keys(patch[first], 0.02).tolist()]).all()
+    again, fresh2, slots2 = vs.insert(patch[:100], 100.0, with_slots=True)  # a new pass: new slots, fresh counts
+    assert fresh2.all() and not np.isin(slots2, slots).any()
+    assert (vs.hits(slots2) == [_voxel_counts(patch[:100], 0.02)[k] for k in voxel_keys(patch[:100][again], 0.02).tolist()]).all()
+    assert (vs.hits(slots) == [2 * counts[k] for k in voxel_keys(patch[first], 0.02).tolist()]).all()  # kept
+    before = vs.hits(slots2).copy()
+    _, fresh3, slots3 = vs.insert(patch, 200.0, with_slots=True)  # a third pass: the block is closed
+    assert not fresh3.any()
+    np.testing.assert_array_equal(vs.hits(slots2), before)
+    resumed = VoxelSet.from_state(pickle.loads(pickle.dumps(vs.state())), revisit_s=30.0)
+    assert len(resumed) == len(vs) and np.array_equal(np.sort(resumed.points(), axis=0), np.sort(vs.points(), axis=0))
+
+
+def _stem_sweeps(radius: float, rng, n_scans: int = 200, path_y: float = -2.0, sigma: float = 0.02) -> list:
+    """Sweeps (world = base frame) of a vertical stem at the origin from a path at ``path_y`` (m): returns on the half
+    the viewer sees, 1.0-1.6 m up, with Gaussian range noise ``sigma`` (m) along each ray, density falling with range^2."""
+    sweeps = []
+    for k in range(n_scans):
+        view = np.array([-10.0 + 20.0 * k / n_scans, path_y, 0.8])
+        dist = np.hypot(view[0], view[1])
+        n = int(1600 / dist**2) + 5
+        angle = np.arctan2(view[1], view[0]) + rng.uniform(-1, 1, n) * np.arccos(radius / dist)
+        surface = np.c_[radius * np.cos(angle), radius * np.sin(angle), rng.uniform(1.0, 1.6, n)]
+        ray = (surface - view) / np.linalg.norm(surface - view, axis=1, keepdims=True)
+        sweeps.append((surface + ray * rng.normal(0.0, sigma, n)[:, None]).astype(np.float32))
+    return sweeps
+
+
+@pytest.mark.parametrize("mode", ["graph", "icp"])
+def test_hit_counts_remove_the_thinned_maps_dbh_bias(mode):
+    """A 10 cm stem passed at 2 m, 200 sweeps with 2 cm range noise, through the map stage: the 2 cm map keeps one point
+    per voxel of the noise shell, whose outer half holds more voxels, so its unweighted DBH comes out over 1 cm large
+    (the raw returns: within 0.3 cm); weighted by the voxels' hits it is within 0.5 cm."""
+    from dbh.estimate import TreeBox, estimate_trees
+    from dbh.ground import GroundModel
+    from slam.pipeline import Pipeline
+    from treeslam.config import load_config
+
+    rng = np.random.default_rng(11)
+    ground, box = GroundModel.flat_ground(0.0), [TreeBox(0, -0.5, -0.5, -0.5, 0.5, 0.5, 3.0)]
+    errors = {"raw": [], "unweighted": [], "weighted": []}
+    for _ in range(3):
+        sweeps = _stem_sweeps(0.05, rng)
+        pipeline = Pipeline(load_config(overrides={"slam": {"mode": mode}}))
+        for i, sweep in enumerate(sweeps):
+            pipeline._map_scan(0.1 * i, np.eye(4), sweep)
+        poses = {0.1 * i: np.eye(4) for i in range(len(sweeps))}
+        points, hits = pipeline.map_points(poses), pipeline.map_hits(poses)
+        assert len(hits) == len(points) and hits.sum() == sum(len(s) for s in sweeps)  # every return counted once
+        for name, cloud, weights in (("raw", np.concatenate(sweeps), None), ("unweighted", points, None),
+                                     ("weighted", points, hits)):
+            errors[name].append(estimate_trees(cloud, box, ground, pipeline.config.dbh, weights=weights)[0].dbh_m - 0.10)
+    bias = {k: 100 * float(np.mean(v)) for k, v in errors.items()}  # cm
+    assert abs(bias["raw"]) < 0.3 and bias["unweighted"] > 1.0 and abs(bias["weighted"]) < 0.5, bias

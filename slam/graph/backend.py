@@ -10,7 +10,9 @@ ISAM2 gets only the new factors and values at each keyframe; keyframe states old
 than ``isam2.window_s`` are marginalised (``ISAM2.marginalizeLeaves``; landmarks, S and D
 stay), which bounds the update time; each keyframe reads back only the recent poses,
 the landmarks, S and D, and the whole trajectory is read lazily (``trajectory()``,
-``keyframes()``, ``state()``). Non-keyframe
+``keyframes()``, ``state()``). At the end, ``smooth()`` (``Pipeline.finish``) re-optimises every factor
+once in batch when states were marginalised (``slam.graph.batch``), so a loop longer than the window
+corrects the whole trajectory and the final results come from full smoothing. Non-keyframe
 poses are their keyframe's optimised pose times the front end's relative
 motion (scaled by S(0)). Every factor that cannot be added is counted in ``skipped_factors``
 with its reason, and the graph always stays connected.
@@ -29,6 +31,7 @@ from gtsam.symbol_shorthand import B, D, L, S, V, X, Z
 from scipy.spatial.transform import Rotation
 
 from slam.frame import Frame, FrameResult
+from slam.graph.batch import BatchResult, FactorLog
 from slam.graph.config import GraphConfig
 from slam.graph.factors import between_pose_factor, landmark_merge_factor, scaled_between_factor, trunk_factor
 from slam.graph.imu import ImuBuffer, bridge_poses, imu_factor, predict
@@ -136,6 +139,10 @@ class GraphBackend:
         self._live_slots: list[int] = []  # the quarter-window time slots of the live keyframes, oldest first
         self._first_live_kf = 0  # keyframes before this one are marginalised; their poses are frozen in _kf_opt
         self._kf_synced = True  # every live keyframe pose in _kf_opt is ISAM2's current estimate
+        # with a window and isam2.final_batch: every factor and the marginalised states' estimates (``smooth``)
+        window_batch = graph_config.isam2.window_s is not None and graph_config.isam2.final_batch
+        self._factor_log = FactorLog() if window_batch else None
+        self._smoothed: tuple[int, np.ndarray, BatchResult] | None = None  # (keyframes, their poses, the final batch)
         self._recent_keyframes = max(RECENT_KEYFRAMES, graph_config.landmark.prune_after_keyframes + 2)
         self._icp_scale_value, self._range_bias_value = 1.0, 0.0
         self._rng = np.random.default_rng(seed)
@@ -222,10 +229,11 @@ class GraphBackend:
         """ISAM2's full current estimate (live states and landmarks; computed on each read)."""
         return self.isam.calculateEstimate()
 
-    def _scaled(self, T_rel: np.ndarray) -> np.ndarray:
-        """Front-end relative motion(s) (4,4) or (N,4,4) with the translation times the estimated ICP scale."""
+    def _scaled(self, T_rel: np.ndarray, scale: float | None = None) -> np.ndarray:
+        """Front-end relative motion(s) (4,4) or (N,4,4) with the translation times the estimated ICP scale
+        (or ``scale``)."""
         out = np.array(T_rel, float, copy=True)
-        out[..., :3, 3] *= self.icp_scale()
+        out[..., :3, 3] *= self.icp_scale() if scale is None else scale
         return out
 
     def _is_keyframe(self, stamp: float, T_front: np.ndarray) -> bool:
@@ -453,21 +461,53 @@ class GraphBackend:
         return ok
 
     # --- landmarks ------------------------------------------------------------------------------
-    def _local_cloud(self, T_front: np.ndarray) -> np.ndarray:
-        """The last few frames' clouds in the current keyframe's base frame (front-end relative poses)."""
-        T_inv = invert_se3(T_front)
-        parts = [transform_points(T_inv @ T, cloud) for T, cloud in self._recent if len(cloud)]
-        if not parts:
-            return np.zeros((0, 3))
-        cloud = np.concatenate(parts)
-        reach = self.config.landmark.max_range_m + 1.0  # what lies beyond cannot become a landmark
-        return cloud[np.einsum("ij,ij->i", cloud[:, :2], cloud[:, :2]) <= reach * reach]
+    def _submap_poses(self, k: int) -> list[np.ndarray]:
+        """The poses (4x4, front end's map frame) the recent clouds are placed with for keyframe k's detection.
 
-    def _detect(self, T_front: np.ndarray, stamp: float) -> list[TrunkDetection]:
+        The front end's own poses, except with ``landmark.submap_from_imu`` the frames before keyframe k: those
+        come from the graph (the IMU's bridge between keyframes, else the keyframe's pose times the front end's
+        motion), moved into the front end's frame at keyframe k, so that only their motion relative to k counts.
+        """
+        poses = [T for T, _ in self._recent]
+        n = len(self._frame_stamps)  # keyframe k's own frame, the last recent one, is not filed yet
+        if not self.config.landmark.submap_from_imu or len(poses) < 2 or n < len(poses) - 1:
+            return poses
+        to_front = self._kf_front[k] @ invert_se3(self._kf_opt[k])  # the graph's map -> the front end's, at k
+        idx = list(range(n - (len(poses) - 1), n))
+        graph = [self._frame_pose(i) for i in idx]
+        bridged = [m for m, i in enumerate(idx) if i in self._bridged and self._frame_kf[i] in self._bridges]
+        if bridged:
+            frames = [idx[m] for m in bridged]
+            j = np.array([self._frame_kf[i] for i in frames])
+            whole = [self._bridges[int(a)] for a in j]
+            placed = bridge_poses(self._kf_opt[j], self._kf_opt[j + 1], np.stack([self._bridged[i][0] for i in frames]),
+                                  np.stack([self._bridged[i][1] for i in frames]),
+                                  np.asarray(self._frame_stamps)[frames] - np.asarray(self._kf_stamps)[j],
+                                  np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
+                                  np.array([w[2] for w in whole]), self.config.imu.gravity)
+            for m, P in zip(bridged, placed):
+                graph[m] = P
+        return [to_front @ P for P in graph] + [poses[-1]]
+
+    def _local_cloud(self, T_front: np.ndarray, poses: list[np.ndarray] | None = None) -> np.ndarray:
+        """The last few frames' clouds in the current keyframe's base frame (placed with ``poses``, front end's map
+        frame; default the front end's own)."""
+        T_inv = invert_se3(T_front)
+        poses = [T for T, _ in self._recent] if poses is None else poses
+        reach = self.config.landmark.max_range_m + 1.0  # what lies beyond cannot become a landmark
+        parts = []
+        for T, (_, cloud) in zip(poses, self._recent):  # each frame cut to the reach, then joined (np.compress: no boolean index)
+            if len(cloud):
+                part = transform_points(T_inv @ T, cloud)
+                x, y = part[:, 0], part[:, 1]
+                parts.append(np.compress(x * x + y * y <= reach * reach, part, axis=0))
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+    def _detect(self, T_front: np.ndarray, stamp: float, poses: list[np.ndarray] | None = None) -> list[TrunkDetection]:
         if self.detector is None:
             self._skip("landmarks", "no_trunk_detector")
             return []
-        cloud = self._local_cloud(T_front)
+        cloud = self._local_cloud(T_front, poses)
         if len(cloud) == 0:
             self._skip("landmarks", "no_detection_cloud_in_frames")
             return []
@@ -487,7 +527,9 @@ class GraphBackend:
         T_det_front = T_front
         if cfg.landmark.detect_in_level_frame:
             T_det_front = invert_se3(self._front_to_level) @ level_frame(self._front_to_level @ T_front)
-        detections = self.inputs.detect(self._detect, T_det_front, stamp, self.skipped)  # recorded for restore()
+        poses = self._submap_poses(k)
+        detections = self.inputs.detect(lambda T, t: self._detect(T, t, poses), T_det_front, stamp,
+                                        self.skipped)  # recorded for restore()
         changed: set[int] = set()
         if len(detections) < 3:
             self._skip("landmarks", "fewer_than_3_trunks")
@@ -673,6 +715,8 @@ class GraphBackend:
         graph = gtsam.NonlinearFactorGraph() if graph is None else graph
         values = gtsam.Values() if values is None else values
         self._file_new_keys(values)
+        if self._factor_log is not None:
+            self._factor_log.add(graph)
         if self._groups is None:
             self.isam.update(graph, values, [], None, None, None, force_relinearize)
             return
@@ -701,10 +745,12 @@ class GraphBackend:
         while len(self._live_slots) > 1 and self._live_slots[0] != newest and (self._live_slots[0] + 1) * slot < stamp - window:
             stop = int(np.searchsorted(self._kf_stamps, (self._live_slots[0] + 1) * slot, side="left"))
             self._read_poses(self._first_live_kf, stop)
+            keys = [key for k in range(self._first_live_kf, stop) for key in self._kf_keys[k]]
             leaving = gtsam.KeyList()
-            for k in range(self._first_live_kf, stop):
-                for key in self._kf_keys[k]:
-                    leaving.push_back(key)
+            for key in keys:
+                leaving.push_back(key)
+            if self._factor_log is not None:  # their last estimate, where the final batch starts them
+                self._factor_log.freeze(self.isam, keys)
             self.isam.marginalizeLeaves(leaving)
             self._first_live_kf = stop
             self._live_slots.pop(0)
@@ -758,39 +804,97 @@ class GraphBackend:
         restore_graph(fresh, state)
         self.__dict__.update(fresh.__dict__)
 
+    def smooth(self) -> bool:
+        """The final results from one batch over the whole graph, when states were marginalised (``isam2.final_batch``).
+
+        ``FactorLog.optimise``: Levenberg-Marquardt over every factor ever given to ISAM2, from the marginalised
+        states' last estimate and ISAM2's; ``trajectory``, ``keyframes`` and ``trees`` give its poses, ICP scale and
+        landmarks until the next keyframe. The live estimate (ISAM2 and its window) is left as it is. Returns
+        whether the final results come from a batch; a failed batch is logged and counted (``final_batch_failed``)
+        and the window's estimate stays the result.
+        """
+        if self._factor_log is None or self._first_live_kf == 0:
+            return False
+        if self._batch() is not None:
+            return True
+        n = len(self._kf_stamps)
+        try:
+            result = self._factor_log.optimise(self.isam)
+            poses = np.stack([result.values.atPose3(X(k)).matrix() for k in range(n)])
+        except RuntimeError as exc:
+            self.counters["final_batch_failed"] += 1
+            log.warning("the final batch over the whole graph failed (%s): the window's estimate stays", exc)
+            return False
+        if not np.all(np.isfinite(poses)):
+            self.counters["final_batch_failed"] += 1
+            log.warning("the final batch over the whole graph gave non-finite poses: the window's estimate stays")
+            return False
+        self._smoothed = (n, poses, result)
+        log.info("final batch over %d factors: %d iterations, %.1f s, error %.1f -> %.1f", result.factors,
+                 result.iterations, result.seconds, result.error_before, result.error_after)
+        return True
+
+    def _batch(self) -> tuple[np.ndarray, BatchResult] | None:
+        """The final batch's keyframe poses (K,4,4) and result while it is current (no keyframe came since), else None."""
+        if self._smoothed is None or self._smoothed[0] != len(self._kf_stamps):
+            return None
+        return self._smoothed[1], self._smoothed[2]
+
+    def _final_keyframes(self) -> tuple[np.ndarray, float]:
+        """Keyframe poses (K,4,4) and ICP scale of the results: the final batch's while it is current, else the live ones."""
+        batch = self._batch()
+        if batch is None:
+            self._sync_poses()
+            return self._kf_opt, self.icp_scale()
+        poses, result = batch
+        scale = float(result.values.atVector(S(0))[0]) if result.values.exists(S(0)) else self.icp_scale()
+        return poses, scale
+
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps (N,) and optimised poses (N,4,4) of every frame."""
+        """Stamps (N,) and optimised poses (N,4,4) of every frame (from the final batch after ``smooth``)."""
         if not self._frame_stamps:
             return np.zeros(0), np.zeros((0, 4, 4))
-        self._sync_poses()
+        kf_poses, scale = self._final_keyframes()
         stamps = np.asarray(self._frame_stamps)
         kf = np.asarray(self._frame_kf)
-        poses = np.einsum("nij,njk->nik", self._kf_opt[kf], self._scaled(np.stack(self._frame_rel)))
+        poses = np.einsum("nij,njk->nik", kf_poses[kf], self._scaled(np.stack(self._frame_rel), scale))
         if self._bridged:  # the frames between two keyframes that the IMU joined: from the IMU, not the front end
             idx = np.fromiter(self._bridged, dtype=np.int64, count=len(self._bridged))
             k = kf[idx]
             part = [self._bridged[i] for i in idx.tolist()]
             whole = [self._bridges[j] for j in k.tolist()]
-            poses[idx] = bridge_poses(self._kf_opt[k], self._kf_opt[k + 1], np.stack([r for r, _ in part]),
+            poses[idx] = bridge_poses(kf_poses[k], kf_poses[k + 1], np.stack([r for r, _ in part]),
                                       np.stack([p for _, p in part]), stamps[idx] - np.asarray(self._kf_stamps)[k],
                                       np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
                                       np.array([w[2] for w in whole]), self.config.imu.gravity)
         return stamps, poses
 
-    def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps (K,) and optimised poses (K,4,4) of the keyframes (marginalised ones: their last estimate)."""
-        self._sync_poses()
-        return np.asarray(self._kf_stamps), self._kf_opt.copy()
+    def keyframes(self, live: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps (K,) and optimised poses (K,4,4) of the keyframes: the final batch's after ``smooth``, else (and with
+        ``live``) the live estimate (marginalised ones: their last estimate)."""
+        if live:
+            self._sync_poses()
+            return np.asarray(self._kf_stamps), self._kf_opt.copy()
+        return np.asarray(self._kf_stamps), self._final_keyframes()[0].copy()
 
-    def _tree_record(self, lm: Landmark) -> TreeRecord:
+    def _tree_record(self, lm: Landmark, xy: np.ndarray | None = None) -> TreeRecord:
+        """The landmark's record, at ``xy`` (m, world plane) if given, else at its live position."""
         sigma = lm.radius_sigma
-        return TreeRecord(tree_id=lm.landmark_id, x=float(lm.xy[0]), y=float(lm.xy[1]), z_ground=lm.z_ground,
+        xy = lm.xy if xy is None else xy
+        return TreeRecord(tree_id=lm.landmark_id, x=float(xy[0]), y=float(xy[1]), z_ground=lm.z_ground,
                           dbh_m=2.0 * lm.radius, dbh_sigma_m=2.0 * sigma if np.isfinite(sigma) else float("nan"),
                           status="ok", n_observations=len(lm.observations), updated_at=float(lm.observations[-1].stamp))
 
     def trees(self) -> list[TreeRecord]:
-        """One record per confirmed landmark (id = landmark id, stable)."""
-        return [self._tree_record(lm) for lm in sorted(self.landmarks.confirmed(), key=lambda lm: lm.landmark_id)]
+        """One record per confirmed landmark (id = landmark id, stable; positions from the final batch after ``smooth``)."""
+        batch = self._batch()
+        values = None if batch is None else batch[1].values
+
+        def xy(lm: Landmark) -> np.ndarray | None:
+            key = L(lm.landmark_id)
+            return np.asarray(values.atPoint2(key)) if values is not None and values.exists(key) else None
+
+        return [self._tree_record(lm, xy(lm)) for lm in sorted(self.landmarks.confirmed(), key=lambda lm: lm.landmark_id)]
 
     def skipped_factors(self) -> dict[str, int]:
         """``"kind:reason" -> count`` of every factor that was not added."""
@@ -805,6 +909,12 @@ class GraphBackend:
         out["icp_scale"] = self.icp_scale()
         out["trunk_range_bias_m"] = self._range_bias_value
         out["keyframes_marginalised"] = self._first_live_kf
+        batch = self._batch()
+        if batch is not None:
+            result = batch[1]
+            out.update(final_batch_s=result.seconds, final_batch_iterations=result.iterations,
+                       final_batch_factors=result.factors, final_batch_error_before=result.error_before,
+                       final_batch_error_after=result.error_after, final_icp_scale=self._final_keyframes()[1])
         for key, n in self.skipped.items():
             out["skipped_factor_" + key.replace(":", "_")] = n
         if self.update_seconds:

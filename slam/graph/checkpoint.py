@@ -8,7 +8,9 @@ trunk detections it made at every keyframe, not the clouds) and ``restore``
 feeds the same calls, in the same order relative to the frames, into a fresh
 back end, with detection answered from the record. The graph, the landmark ids,
 the loop closures and the random draws of the constellation matcher come back
-identical; ``restore`` checks the replayed keyframe poses against the saved ones.
+identical; ``restore`` checks the replayed keyframe poses against the saved ones (the live
+estimate's: not a final batch's). The replay also gives the final batch's factor log
+(``slam.graph.batch``) back, so it needs no room in the state.
 """
 
 from __future__ import annotations
@@ -161,7 +163,7 @@ def graph_state(backend: "GraphBackend") -> GraphState:
         version=GRAPH_STATE_VERSION, seed=backend._seed, imu=log.imu.array(), odom=log.odom.array(),
         frames=log.frames.array(), frame_status=list(log.frame_status), frame_reason=list(log.frame_reason),
         detections=list(log.detections), recent=[(T.copy(), _compact(cloud)) for T, cloud in backend._recent],
-        keyframe_poses=backend.keyframes()[1], update_seconds=list(backend.update_seconds),
+        keyframe_poses=backend.keyframes(live=True)[1], update_seconds=list(backend.update_seconds),
     )
 
 
@@ -207,7 +209,7 @@ def restore_graph(backend: "GraphBackend", state: GraphState) -> None:
     log.frame_status, log.frame_reason = list(state.frame_status), list(state.frame_reason)
     if left:
         raise StateError(f"the graph replay used {len(state.detections) - left} of {len(state.detections)} recorded detections")
-    saved, replayed = state.keyframe_poses, backend.keyframes()[1]
+    saved, replayed = state.keyframe_poses, backend.keyframes(live=True)[1]
     if saved.shape != replayed.shape or (len(saved) and np.max(np.abs(saved[:, :3, 3] - replayed[:, :3, 3])) > REPLAY_TOLERANCE_M):
         raise StateError("the replayed graph differs from the checkpoint (another graph config or version?)")
     backend._recent.clear()

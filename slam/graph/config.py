@@ -99,6 +99,13 @@ class LandmarkConfig(StrictModel):
     """Confirmed landmarks whose axes are closer than this are merged, metres."""
     submap_frames: int = Field(5, ge=1)
     """Frames accumulated into the local cloud that trunks are detected in."""
+    submap_from_imu: bool = True
+    """Place the local cloud's earlier frames by the IMU's motion to the keyframe (``slam.graph.imu.bridge_poses``
+    between the optimised previous keyframe and the keyframe's guess), not by the front end's: the front end's
+    frame-to-frame jitter (0.7 cm rms) misplaced those frames' points, which shifted every sighting of the keyframe
+    by a common error (0.7 cm rms on the young loop) that the graph takes for a pose error (young / mixed / mature
+    loop APE, medians of five replays: 0.62 / 0.93 / 0.81 -> 0.49 / 0.36 / 0.52 cm, docs/slam-graph.md). Frames
+    without an IMU bridge keep the front end's motion."""
     detect_in_level_frame: bool = True
     """Detect trunks in the keyframe's gravity-level frame (the estimated roll and pitch removed), not its base
     frame: the detector takes z for the stems' direction, and on the young site's 30 % slope the base frame tilts
@@ -152,6 +159,13 @@ class Isam2Config(StrictModel):
     (the same trunks seen on every lap tie all the laps' poses together otherwise). The default holds one lap of
     the simulated plots (104-114 s at 1 m/s), which then come out as with full smoothing. ``null``: keep every
     state (full smoothing)."""
+    final_batch: bool = False
+    """When states were marginalised, take the final results (``GraphBackend.smooth``, called by ``Pipeline.finish``)
+    from one batch Levenberg-Marquardt over every factor ever given to ISAM2, started from ISAM2's estimate and the
+    marginalised states' last one: a loop longer than the window then corrects the whole trajectory, not only the
+    poses still in the window. The live estimate keeps the window. Off by default: on the pipeline's own runs it
+    gained little (whole maple loop APE 3.80 -> 3.49 cm, DBH bias -0.30 -> -0.47 cm) for 109 s at the end of a
+    350 s run (``docs/slam-graph.md``, "The final batch")."""
 
 
 class GraphConfig(StrictModel):
