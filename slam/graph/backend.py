@@ -477,14 +477,7 @@ class GraphBackend:
         graph = [self._frame_pose(i) for i in idx]
         bridged = [m for m, i in enumerate(idx) if i in self._bridged and self._frame_kf[i] in self._bridges]
         if bridged:
-            frames = [idx[m] for m in bridged]
-            j = np.array([self._frame_kf[i] for i in frames])
-            whole = [self._bridges[int(a)] for a in j]
-            placed = bridge_poses(self._kf_opt[j], self._kf_opt[j + 1], np.stack([self._bridged[i][0] for i in frames]),
-                                  np.stack([self._bridged[i][1] for i in frames]),
-                                  np.asarray(self._frame_stamps)[frames] - np.asarray(self._kf_stamps)[j],
-                                  np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
-                                  np.array([w[2] for w in whole]), self.config.imu.gravity)
+            placed = self._bridged_poses(self._kf_opt, np.array([idx[m] for m in bridged]))
             for m, P in zip(bridged, placed):
                 graph[m] = P
         return [to_front @ P for P in graph] + [poses[-1]]
@@ -860,14 +853,19 @@ class GraphBackend:
         poses = np.einsum("nij,njk->nik", kf_poses[kf], self._scaled(np.stack(self._frame_rel), scale))
         if self._bridged:  # the frames between two keyframes that the IMU joined: from the IMU, not the front end
             idx = np.fromiter(self._bridged, dtype=np.int64, count=len(self._bridged))
-            k = kf[idx]
-            part = [self._bridged[i] for i in idx.tolist()]
-            whole = [self._bridges[j] for j in k.tolist()]
-            poses[idx] = bridge_poses(kf_poses[k], kf_poses[k + 1], np.stack([r for r, _ in part]),
-                                      np.stack([p for _, p in part]), stamps[idx] - np.asarray(self._kf_stamps)[k],
-                                      np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
-                                      np.array([w[2] for w in whole]), self.config.imu.gravity)
+            poses[idx] = self._bridged_poses(kf_poses, idx)
         return stamps, poses
+
+    def _bridged_poses(self, kf_poses: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Poses (F,4,4) of the IMU-bridged frames ``frames`` (indices into the frames, each in ``_bridged``), placed
+        by the IMU between their keyframe's and the next keyframe's pose in ``kf_poses`` (K,4,4)."""
+        k = np.asarray(self._frame_kf)[frames]
+        part = [self._bridged[i] for i in frames.tolist()]
+        whole = [self._bridges[j] for j in k.tolist()]
+        return bridge_poses(kf_poses[k], kf_poses[k + 1], np.stack([r for r, _ in part]), np.stack([p for _, p in part]),
+                            np.asarray(self._frame_stamps)[frames] - np.asarray(self._kf_stamps)[k],
+                            np.stack([w[0] for w in whole]), np.stack([w[1] for w in whole]),
+                            np.array([w[2] for w in whole]), self.config.imu.gravity)
 
     def keyframes(self, live: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Stamps (K,) and optimised poses (K,4,4) of the keyframes: the final batch's after ``smooth``, else (and with
