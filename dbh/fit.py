@@ -155,25 +155,19 @@ def fit_circles(xy: np.ndarray, mask: np.ndarray | None = None, method: str = "h
         raise ValueError(f"unknown circle fit {method!r}; expected one of {CIRCLE_METHODS}")
     B = xy.shape[0]
     count = mask.sum(axis=1)
-    if weights is None:
-        m = mask.astype(float)
-        n = m.sum(axis=1)
-        centroid = _masked_mean(xy, mask)
-    else:  # every row scaled by sqrt(weight): the design's moment matrix is the weighted one
-        w = np.where(mask, weights, 0.0)
-        m, n = np.sqrt(w), w.sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            centroid = (xy * w[..., None]).sum(axis=1) / n[:, None]
+    w = mask.astype(float) if weights is None else np.where(mask, weights, 0.0)
+    m, n = np.sqrt(w), w.sum(axis=1)  # every row scaled by sqrt(weight): the design's moments are the weighted ones
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centroid = (xy * w[..., None]).sum(axis=1) / n[:, None]
     centroid = np.where(np.isfinite(centroid), centroid, 0.0)
     dx = xy[..., 0] - centroid[:, None, 0]
     dy = xy[..., 1] - centroid[:, None, 1]
     X, Y = dx * m, dy * m
-    Z = X * X + Y * Y if weights is None else (dx * dx + dy * dy) * m
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z_mean = Z.sum(axis=1) / np.maximum(n, 1) if weights is None else (Z * m).sum(axis=1) / n
+    Z = (dx * dx + dy * dy) * m
+    z_mean = (Z * m).sum(axis=1) / np.where(n > 0, n, 1.0)
     if method == "taubin":
         scale = 2.0 * np.sqrt(np.maximum(z_mean, _FLOAT_TINY))
-        Z0 = (Z - z_mean[:, None]) / scale[:, None] * m if weights is None else (Z - z_mean[:, None] * m) / scale[:, None]
+        Z0 = (Z - z_mean[:, None] * m) / scale[:, None]
         design = np.stack([Z0, X, Y], axis=-1)
         _, _, Vt = np.linalg.svd(design, full_matrices=False)
         A3 = Vt[:, 2, :]
