@@ -8,7 +8,8 @@ Two kinds of write:
     pickled) every ``checkpoint_interval_s``; a crash costs at most the scans
     since the last checkpoint, which a restart re-maps from then on. Its
     per-scan clouds (``PipelineState.clouds``, graph mode, append-only) go to
-    their own table, each written once (in transactions of ``CLOUD_CHUNK_BYTES``),
+    their own table, each written once (in transactions of ``CLOUD_CHUNK_BYTES``) with its points' hit slots
+    (``PipelineState.cloud_slots``) beside it,
     so a checkpoint's cost follows what is new since the last one rather than
     the length of the drive. The pipeline's own process writes the checkpoints
     (``service.process.checkpoint_to``) through its own connection; the
@@ -59,16 +60,22 @@ class PickledState:
     blob: bytes
     clouds: list | None
     """``(stamp, (N,3) array)`` pairs, or None when the state has no ``clouds`` list."""
+    slots: list | None = None
+    """Per cloud its points' hit slots ((N,) array, ``PipelineState.cloud_slots``), or None when the state has none."""
 
 
 def pickle_state(pipeline_state: object) -> PickledState:
-    """Pickle a pipeline state; its per-scan clouds (``PipelineState.clouds``, a list) are left out and kept apart."""
+    """Pickle a pipeline state; its per-scan clouds (``PipelineState.clouds``, a list) and their hit slots
+    (``cloud_slots``, when it has one per cloud) are left out and kept apart."""
     clouds = getattr(pipeline_state, "clouds", None) if dataclasses.is_dataclass(pipeline_state) else None
+    slots = getattr(pipeline_state, "cloud_slots", None) if isinstance(clouds, list) else None
+    if not isinstance(slots, list) or len(slots) != len(clouds):
+        slots = None
     if isinstance(clouds, list):
-        pipeline_state = dataclasses.replace(pipeline_state, clouds=[])
+        pipeline_state = dataclasses.replace(pipeline_state, clouds=[], **({} if slots is None else {"cloud_slots": []}))
     else:
         clouds = None
-    return PickledState(pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL), clouds)
+    return PickledState(pickle.dumps(pipeline_state, protocol=pickle.HIGHEST_PROTOCOL), clouds, slots)
 
 
 class ServiceState:
@@ -87,9 +94,12 @@ class ServiceState:
                 CREATE TABLE IF NOT EXISTS trees (id INTEGER PRIMARY KEY, seq INTEGER NOT NULL, payload TEXT NOT NULL);
                 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
                 CREATE TABLE IF NOT EXISTS pipeline (slot INTEGER PRIMARY KEY CHECK (slot = 0), stamp REAL, state BLOB NOT NULL);
-                CREATE TABLE IF NOT EXISTS clouds (idx INTEGER PRIMARY KEY, stamp REAL NOT NULL, dtype TEXT NOT NULL, data BLOB NOT NULL);
+                CREATE TABLE IF NOT EXISTS clouds (idx INTEGER PRIMARY KEY, stamp REAL NOT NULL, dtype TEXT NOT NULL, data BLOB NOT NULL,
+                                                   slots_dtype TEXT, slots BLOB);
                 """
             )
+            if "slots" not in [r[1] for r in self._db.execute("PRAGMA table_info(clouds)")]:  # a file from before the hit slots
+                self._db.executescript("ALTER TABLE clouds ADD COLUMN slots_dtype TEXT; ALTER TABLE clouds ADD COLUMN slots BLOB;")
             row = self._db.execute("SELECT value FROM meta WHERE key = 'checkpoint_clouds'").fetchone()
             n_clouds = json.loads(row[0]) if row is not None else None
             # only the clouds of the last checkpoint: rows past it are left over from a checkpoint cut short
@@ -134,34 +144,36 @@ class ServiceState:
         """Stamps of the per-scan clouds of the last checkpoint this connection wrote or found (s)."""
         return list(self._cloud_stamps)
 
-    def _cloud_rows(self, clouds: list) -> tuple[list[tuple], list[float], bool]:
-        """The rows that bring the clouds table to ``clouds`` ((stamp, (N,3) array) pairs): only the new ones when
-        the stored ones are its prefix (the pipeline appends), else all of them (``reset``: the table must be
-        cleared first); and the stamps of every cloud the table then holds."""
+    def _cloud_rows(self, clouds: list, slots: list | None = None) -> tuple[list[tuple], list[float], bool]:
+        """The rows that bring the clouds table to ``clouds`` ((stamp, (N,3) array) pairs, with ``slots`` their hit slots
+        or None): only the new ones when the stored ones are its prefix (the pipeline appends), else all of them
+        (``reset``: the table must be cleared first); and the stamps of every cloud the table then holds."""
         stamps = [float(stamp) for stamp, _ in clouds]
         n = len(self._cloud_stamps)
         reset = n > len(stamps) or stamps[:n] != self._cloud_stamps  # another pipeline (a fresh map): start over
         if reset:
             n = 0
-        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, cloud) for i, (_, cloud) in enumerate(clouds[n:], n)]
+        rows = [(i, stamps[i], np.asarray(cloud).dtype.str, cloud, None if slots is None else np.asarray(slots[i]))
+                for i, (_, cloud) in enumerate(clouds[n:], n)]
         return rows, stamps, reset
 
-    def _write_clouds(self, clouds: list, chunk_bytes: int) -> tuple[int, list[float]]:
+    def _write_clouds(self, clouds: list, chunk_bytes: int, slots: list | None = None) -> tuple[int, list[float]]:
         """Append the new clouds in transactions of about ``chunk_bytes`` each (rows past the stored checkpoint's
         ``checkpoint_clouds`` are ignored by ``load``, so a write cut short leaves the last checkpoint whole).
         Returns the bytes written and the stamps of all clouds."""
-        rows, stamps, reset = self._cloud_rows(clouds)
+        rows, stamps, reset = self._cloud_rows(clouds, slots)
         if reset:  # the stored checkpoint belongs to another map: drop it with its clouds, in one transaction
             self._transaction([("DELETE FROM clouds", ()), ("DELETE FROM pipeline", ()),
                                ("DELETE FROM meta WHERE key IN ('checkpoint_clouds', 'checkpoint_stamp')", ())])
             self._cloud_stamps = []
         written, chunk, size = 0, [], 0
-        for i, (idx, stamp, dtype, cloud) in enumerate(rows):
+        for i, (idx, stamp, dtype, cloud, cloud_slots) in enumerate(rows):
             data = np.ascontiguousarray(cloud).tobytes()
-            chunk.append((idx, stamp, dtype, data))
-            size += len(data)
+            slot_data = None if cloud_slots is None else np.ascontiguousarray(cloud_slots).tobytes()
+            chunk.append((idx, stamp, dtype, data, None if cloud_slots is None else cloud_slots.dtype.str, slot_data))
+            size += len(data) + len(slot_data or b"")
             if size >= chunk_bytes or i == len(rows) - 1:
-                self._transaction([("INSERT OR REPLACE INTO clouds (idx, stamp, dtype, data) VALUES (?, ?, ?, ?)", chunk)])
+                self._transaction([("INSERT OR REPLACE INTO clouds (idx, stamp, dtype, data, slots_dtype, slots) VALUES (?, ?, ?, ?, ?, ?)", chunk)])
                 written += size
                 chunk, size = [], 0
         return written, stamps
@@ -177,7 +189,7 @@ class ServiceState:
         start = time.perf_counter()
         pickled = pipeline_state if isinstance(pipeline_state, PickledState) else pickle_state(pipeline_state)
         blob, clouds = pickled.blob, pickled.clouds
-        cloud_bytes, stamps = self._write_clouds(clouds, chunk_bytes) if clouds is not None else (0, None)
+        cloud_bytes, stamps = self._write_clouds(clouds, chunk_bytes, pickled.slots) if clouds is not None else (0, None)
         meta = {**meta, "checkpoint_stamp": stamp, "checkpoint_bytes": len(blob) + cloud_bytes,
                 "checkpoint_clouds": None if stamps is None else len(stamps)}
         self._transaction([
@@ -196,7 +208,8 @@ class ServiceState:
             meta = {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
             row = self._db.execute("SELECT state FROM pipeline WHERE slot = 0").fetchone()
             n_clouds = meta.get("checkpoint_clouds")
-            cloud_rows = [] if n_clouds is None else self._db.execute("SELECT stamp, dtype, data FROM clouds WHERE idx < ? ORDER BY idx", (n_clouds,)).fetchall()
+            cloud_rows = [] if n_clouds is None else self._db.execute(
+                "SELECT stamp, dtype, data, slots_dtype, slots FROM clouds WHERE idx < ? ORDER BY idx", (n_clouds,)).fetchall()
         pipeline_state = None
         if row is not None:
             try:
@@ -204,8 +217,12 @@ class ServiceState:
                 if n_clouds is not None:
                     if len(cloud_rows) != n_clouds:
                         raise ValueError(f"{len(cloud_rows)} of {n_clouds} clouds stored")
-                    clouds = [(stamp, np.frombuffer(data, np.dtype(dtype)).reshape(-1, 3).copy()) for stamp, dtype, data in cloud_rows]
+                    clouds = [(stamp, np.frombuffer(data, np.dtype(dtype)).reshape(-1, 3).copy()) for stamp, dtype, data, _, _ in cloud_rows]
                     pipeline_state = dataclasses.replace(pipeline_state, clouds=clouds)
+                    if getattr(pipeline_state, "cloud_slots", None) is not None:  # the slots are beside the clouds, or unknown
+                        known = all(row[4] is not None for row in cloud_rows)
+                        slots = [np.frombuffer(row[4], np.dtype(row[3])).copy() for row in cloud_rows] if known else None
+                        pipeline_state = dataclasses.replace(pipeline_state, cloud_slots=slots)
             except Exception:
                 pipeline_state = None
                 meta["pipeline_state_unreadable"] = True

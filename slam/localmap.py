@@ -40,6 +40,15 @@ def _tile_major_keys(idx: np.ndarray) -> np.ndarray:
     return (tile_key << _LOCAL_BITS) | local_key
 
 
+def _run_starts(values: np.ndarray) -> np.ndarray:
+    """Bool mask (N,) of where each run of equal values of a 1-D array begins (``np.r_[True, v[1:] != v[:-1]]``,
+    without its index-trick overhead and extra copy)."""
+    starts = np.empty(len(values), bool)
+    starts[:1] = True
+    np.not_equal(values[1:], values[:-1], out=starts[1:])
+    return starts
+
+
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     """Pack the integer voxel coordinates of points (N,3) into int64 keys (21 bits per axis)."""
     idx = np.floor(points / voxel).astype(np.int64) + _KEY_OFFSET
@@ -53,7 +62,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     keys = voxel_keys(points, voxel)
     order = np.argsort(keys)  # unstable (SIMD) sort; the first point of a voxel is its smallest index
     keys = keys[order]
-    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    starts = np.flatnonzero(_run_starts(keys))
     first = np.sort(np.minimum.reduceat(order, starts))
     return np.ascontiguousarray(points[first], dtype=np.float32)
 
@@ -90,8 +99,8 @@ class VoxelMap:
         keys = _tile_major_keys(np.clip(idx, 0, (1 << _KEY_BITS) - 1))
         order = np.argsort(keys)  # one (SIMD) sort: grouped by tile, then by voxel
         keys = keys[order]
-        first = np.r_[True, keys[1:] != keys[:-1]]  # any one point per voxel within a scan
-        counts = np.diff(np.r_[np.flatnonzero(first), len(keys)]).astype(np.int64)
+        first = _run_starts(keys)  # any one point per voxel within a scan
+        counts = np.diff(np.flatnonzero(first), append=len(keys)).astype(np.int64)
         keys, order = keys[first], order[first]
         tiles = keys >> _LOCAL_BITS
         local = (keys & ((1 << _LOCAL_BITS) - 1)).astype(np.int32)  # within a tile 24 bits say which voxel
@@ -196,10 +205,12 @@ def _grown(buffer: np.ndarray, size: int) -> np.ndarray:
 class VoxelSet:
     """Which voxels have been seen: one bit per voxel in 16 cm blocks, no points (graph mode's coverage map).
 
-    Blocks are found through a sorted array of their keys (a scan touches a few thousand blocks, so one
+    Blocks are found through sorted arrays of their keys (a scan touches a few thousand blocks, so one
     ``searchsorted`` of those), voxels are bits of the block's 64 bytes. An insert is one sort of the
-    batch's voxel keys plus vectorised gathers (no per-tile Python loop, no merge, no rehash) and one
-    insertion of the new block keys into the sorted index (a memmove of 16 bytes per block held).
+    batch's voxel keys plus vectorised gathers (no per-tile Python loop, no rehash). New block keys go into a
+    small sorted index of recent blocks, merged into the main one once it holds an eighth as many
+    (``RECENT_BLOCKS`` at least): a scan's insertion moves the small index only, not the 16 bytes per block held
+    of the main one (that took 6 ms a scan at 900 k blocks; the 5-minute mature loop ends with 500 k).
     Memory: 64 bytes per touched block plus 24 bytes of key and id, 2-3 bytes per voxel on a 2 cm
     forest map (``VoxelMap``: 16), and the hits below.
 
@@ -217,12 +228,19 @@ class VoxelSet:
     new row, so the earlier pass's counts stay with its points; a closed block counts nothing more.
     """
 
+    RECENT_BLOCKS = 1 << 14
+    """The recent blocks' index is merged into the main one past this many (or an eighth of the main one's)."""
+    SLOTS_PER_ROW = 1 << _LOCAL_VOXEL_BITS
+    """Hit slots per block row (one per voxel of the block): every slot ``insert`` gave is below rows held x this."""
+
     def __init__(self, voxel: float, revisit_s: float | None = None, max_passes: int = 2) -> None:
         self.voxel = voxel
         self.revisit_s = revisit_s
         self.max_passes = int(max_passes)
         self._block_keys = np.zeros(0, np.int64)  # sorted
         self._block_ids = np.zeros(0, np.int64)  # the id (row of the bits) of each sorted key
+        self._recent_keys = np.zeros(0, np.int64)  # sorted, the blocks added since the last merge (none of them above)
+        self._recent_ids = np.zeros(0, np.int64)
         self._keys_by_id = np.zeros(4096, np.int64)  # the first _n_blocks are used
         self._bits = np.zeros(4096 * _BLOCK_BYTES, np.uint8)
         self._seen_at = np.full(4096, -np.inf)  # per block id: stamp (s) of the last insert that touched it
@@ -233,7 +251,8 @@ class VoxelSet:
 
     def _voxel_keys(self, points: np.ndarray) -> np.ndarray:
         """Block-major voxel keys (N,) int64: the block (18 bits per axis) above the voxel inside it (3 per axis)."""
-        idx = np.floor(points.T / self.voxel).astype(np.int64, order="C")  # (3,N): one contiguous row per axis
+        scaled = np.divide(points.T, self.voxel, order="C")  # (3,N): one contiguous row per axis
+        idx = np.floor(scaled, out=scaled).astype(np.int64)
         idx += _KEY_OFFSET
         np.clip(idx, 0, (1 << _KEY_BITS) - 1, out=idx)
         x, y, z = idx
@@ -248,20 +267,42 @@ class VoxelSet:
 
     def _block_rows(self, block_keys: np.ndarray) -> np.ndarray:
         """Rows (ids) of sorted unique block keys, creating the blocks not held yet."""
-        pos = np.searchsorted(self._block_keys, block_keys)
-        known = np.zeros(len(block_keys), bool)
-        if len(self._block_keys):
-            known = self._block_keys[np.minimum(pos, len(self._block_keys) - 1)] == block_keys
-        rows = np.empty(len(block_keys), np.int64)
-        rows[known] = self._block_ids[pos[known]]
-        new = block_keys[~known]
+        rows = np.full(len(block_keys), -1, np.int64)
+        for keys, ids in ((self._block_keys, self._block_ids), (self._recent_keys, self._recent_ids)):
+            at, held = self._find(keys, block_keys)
+            rows[held] = ids[at[held]]
+        unknown = rows < 0
+        new = block_keys[unknown]
         if len(new):
             ids = self._new_rows(new)
-            # one linear insertion per scan (a memmove of 16 bytes per block held: 1.6 MB at 4.7 M voxels)
-            self._block_keys = np.insert(self._block_keys, pos[~known], new)
-            self._block_ids = np.insert(self._block_ids, pos[~known], ids)
-            rows[~known] = ids
+            pos = np.searchsorted(self._recent_keys, new)  # one linear insertion into the small index
+            self._recent_keys = np.insert(self._recent_keys, pos, new)
+            self._recent_ids = np.insert(self._recent_ids, pos, ids)
+            rows[unknown] = ids
+            if len(self._recent_keys) > max(self.RECENT_BLOCKS, len(self._block_keys) >> 3):
+                self._merge_recent()
         return rows
+
+    @staticmethod
+    def _find(sorted_keys: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where each of ``keys`` sits in ``sorted_keys`` and whether it is there (positions (K,), bool (K,))."""
+        if len(sorted_keys) == 0:
+            return np.zeros(len(keys), np.int64), np.zeros(len(keys), bool)
+        at = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+        return at, sorted_keys[at] == keys
+
+    def _merge_recent(self) -> None:
+        """Fold the recent blocks' index into the main one (one linear insertion; disjoint keys)."""
+        pos = np.searchsorted(self._block_keys, self._recent_keys)
+        self._block_keys = np.insert(self._block_keys, pos, self._recent_keys)
+        self._block_ids = np.insert(self._block_ids, pos, self._recent_ids)
+        self._recent_keys, self._recent_ids = np.zeros(0, np.int64), np.zeros(0, np.int64)
+
+    def _reassign(self, keys: np.ndarray, ids: np.ndarray) -> None:
+        """Point the held block ``keys`` (sorted, unique) at the rows ``ids`` in whichever index holds them."""
+        for sorted_keys, sorted_ids in ((self._block_keys, self._block_ids), (self._recent_keys, self._recent_ids)):
+            at, held = self._find(sorted_keys, keys)
+            sorted_ids[at[held]] = ids[held]
 
     def _new_rows(self, keys: np.ndarray) -> np.ndarray:
         """Ids of fresh rows (zero bits and hits, never seen) for the block ``keys``; the index is the caller's."""
@@ -284,20 +325,21 @@ class VoxelSet:
         Returns ``(first, fresh)``: ``first`` (M,) the index of the first point of each voxel of the batch,
         in input order (a voxel downsample of the batch), and ``fresh`` (M,) bool, True for the voxels the
         set did not hold before: each new voxel is reported exactly once (once per pass of its block with
-        ``revisit_s``, on its first ``max_passes`` passes). ``with_slots`` adds ``slots`` (M,) int64: where each
-        voxel's hits of this pass are counted (``hits``)."""
+        ``revisit_s``, on its first ``max_passes`` passes). ``with_slots`` adds ``slots`` (M,): where each
+        voxel's hits of this pass are counted (``hits``), uint32 while the set has fewer than 2**23 block rows
+        (17 times the 5-minute mature loop's), int64 beyond."""
         if len(points_world) == 0:
             empty = (np.zeros(0, np.int64), np.zeros(0, bool))
-            return (*empty, np.zeros(0, np.int64)) if with_slots else empty
+            return (*empty, np.zeros(0, self._slot_dtype())) if with_slots else empty
         keys = self._voxel_keys(np.asarray(points_world))
         order = np.argsort(keys)  # one (SIMD) sort: grouped by block, then by voxel
         keys = keys[order]
-        starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+        starts = np.flatnonzero(_run_starts(keys))
         first = np.minimum.reduceat(order, starts)  # the first point of each voxel, as voxel_downsample keeps
-        n_points = np.diff(np.r_[starts, len(keys)])
+        n_points = np.diff(starts, append=len(keys))
         keys = keys[starts]
         block = keys >> _LOCAL_VOXEL_BITS
-        new_block = np.r_[True, block[1:] != block[:-1]]
+        new_block = _run_starts(block)
         block_of_voxel = np.cumsum(new_block) - 1
         block_rows = self._block_rows(block[new_block])
         closed = None
@@ -308,30 +350,38 @@ class VoxelSet:
         byte = rows * _BLOCK_BYTES + (local >> 3)
         bit = np.left_shift(1, local & 7).astype(np.uint8)
         fresh = (self._bits[byte] & bit) == 0
-        if closed is not None and closed.any():
-            fresh &= ~closed[block_of_voxel]
+        counts = None if closed is None or not closed.any() else ~closed[block_of_voxel]  # the voxels of open blocks
+        if counts is not None:
+            fresh &= counts
         if fresh.any():
             byte_f, bit_f = byte[fresh], bit[fresh]  # sorted by voxel key: voxels sharing a byte are neighbours
-            group = np.flatnonzero(np.r_[True, byte_f[1:] != byte_f[:-1]])
+            group = np.flatnonzero(_run_starts(byte_f))
             self._bits[byte_f[group]] |= np.bitwise_or.reduceat(bit_f, group)
             self._count += int(fresh.sum())
         slots = (rows << _LOCAL_VOXEL_BITS) | local
-        counted = slots if closed is None or not closed.any() else slots[~closed[block_of_voxel]]
-        added = n_points if closed is None or not closed.any() else n_points[~closed[block_of_voxel]]
+        counted = slots if counts is None else slots[counts]
+        added = n_points if counts is None else n_points[counts]
         self._hits[counted] = np.minimum(self._hits[counted] + added, SET_MAX_HITS)  # one slot per voxel of the batch
-        picked = np.zeros(len(order), bool)  # back to input order without a second sort
-        picked[first] = True
-        is_fresh = np.zeros(len(order), bool)
-        is_fresh[first[fresh]] = True
+        voxel_at = np.zeros(len(order), np.int32)  # back to input order without a second sort: 1 + each first point's voxel
+        voxel_at[first] = np.arange(1, len(first) + 1, dtype=np.int32)
+        first = np.flatnonzero(voxel_at)
+        voxel = voxel_at[first] - 1
         if with_slots:
-            slot_at = np.zeros(len(order), np.int64)
-            slot_at[first] = slots
-        first = np.flatnonzero(picked)
-        return (first, is_fresh[first], slot_at[first]) if with_slots else (first, is_fresh[first])
+            return first, fresh[voxel], slots[voxel].astype(self._slot_dtype())
+        return first, fresh[voxel]
+
+    def _slot_dtype(self) -> type:
+        """The narrowest dtype that holds every slot of the rows held: uint32 up to 2**23 rows, else int64."""
+        return np.uint32 if self._n_blocks * self.SLOTS_PER_ROW <= 1 << 32 else np.int64
 
     def hits(self, slots: np.ndarray) -> np.ndarray:
         """The points counted (uint8, 1..``SET_MAX_HITS``) in the voxels of ``slots`` (from ``insert(with_slots=True)``) in their pass."""
         return self._hits[np.asarray(slots, np.int64)]
+
+    def set_hits(self, slots: np.ndarray, hits: np.ndarray) -> None:
+        """Put back the counts ``hits`` (uint8) of the voxels ``slots`` (as ``hits(slots)`` gave them),
+        e.g. into a set ``from_state`` restored (its state keeps no hits)."""
+        self._hits[np.asarray(slots, np.int64)] = hits
 
     def _begin_passes(self, block_keys: np.ndarray, block_rows: np.ndarray, stamp: float | None) -> tuple[np.ndarray, np.ndarray]:
         """Per block of a batch (sorted unique keys and their rows): start a new pass where no insert touched it for
@@ -355,7 +405,7 @@ class VoxelSet:
                 ids = self._new_rows(block_keys[again])
                 self._seen_at[ids], self._passes[ids] = stamp, self._passes[old]
                 self._keys_by_id[old] = -1  # the earlier pass's row: its hits only
-                self._block_ids[np.searchsorted(self._block_keys, block_keys[again])] = ids
+                self._reassign(block_keys[again], ids)
                 block_rows = block_rows.copy()
                 block_rows[again] = ids
         return block_rows, self._passes[block_rows] > self.max_passes
@@ -379,7 +429,7 @@ class VoxelSet:
 
     def state(self) -> dict:
         """Plain data to resume from (the block keys in id order, their bits, last stamps and pass counts; 81 bytes per
-        block; not the hits, which a set restored from it counts afresh)."""
+        block; not the hits, which a set restored from it counts afresh unless they are put back, ``set_hits``)."""
         n = self._n_blocks
         return {"voxel": self.voxel, "keys_by_id": self._keys_by_id[:n].copy(), "bits": self._bits[: n * _BLOCK_BYTES].copy(),
                 "seen_at": self._seen_at[:n].copy(), "passes": self._passes[:n].copy()}
@@ -412,6 +462,7 @@ class VoxelSet:
     @property
     def nbytes(self) -> int:
         return int(self._bits.nbytes + self._block_keys.nbytes + self._block_ids.nbytes + self._keys_by_id.nbytes
+                   + self._recent_keys.nbytes + self._recent_ids.nbytes
                    + self._seen_at.nbytes + self._passes.nbytes + self._hits.nbytes)
 
 

@@ -68,7 +68,7 @@ class MapResult:
     """The DBH library's full per-tree results (``dbh.estimate.TreeDbh``), what ``trees.csv`` holds."""
     map_hits: np.ndarray | None = None
     """Per map point (M,) unsigned ints, the points of its 2 cm voxel's pass it stands for (what the DBH fit weights by),
-    or None when unknown (a run resumed from a checkpoint, which keeps no hits)."""
+    or None when unknown (a run resumed from a checkpoint older than ``PipelineState.cloud_hits``)."""
 
 
 @dataclass
@@ -89,6 +89,11 @@ class PipelineState:
     backend: object
     trees: list
     consecutive_fallbacks: int = 0
+    cloud_slots: list | None = None
+    """Graph mode, per cloud of ``clouds``: its points' slots in the coverage map's hit counts (``VoxelSet.insert``),
+    or None when unknown (a state older than the saved hits, or resumed from one)."""
+    cloud_hits: np.ndarray | None = None
+    """With ``cloud_slots``: the hit counts (uint8) at those slots, clouds joined in order, when the state was taken."""
 
 
 STATE_VERSION = 1
@@ -120,7 +125,7 @@ class Pipeline:
         (twice at most), not the drive time."""
         self._cloud_slots: list[np.ndarray] | None = []
         """Graph mode, per cloud of ``_clouds``: each point's slot in ``self.map``'s hit counts (``VoxelSet.hits``);
-        None once unknown (after a restore: checkpoints keep no hits)."""
+        None once unknown (after a restore from a checkpoint that kept no hits)."""
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -312,8 +317,31 @@ class Pipeline:
             local_map=self.local_map.state(),
             map_points=self.map.state() if isinstance(self.map, VoxelSet) else self.map.points().copy(),
             clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
-            consecutive_fallbacks=self._consecutive_fallbacks,
+            consecutive_fallbacks=self._consecutive_fallbacks, **self._hits_state(),
         )
+
+    def _hits_state(self) -> dict:
+        """Graph mode's ``cloud_slots`` and ``cloud_hits`` for ``state()`` (5 bytes per cloud point), when known."""
+        if not self._keep_clouds or self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+            return {}
+        slots = list(self._cloud_slots)
+        hits = np.concatenate([self.map.hits(s) for s in slots]) if slots else np.zeros(0, np.uint8)
+        return {"cloud_slots": slots, "cloud_hits": hits}
+
+    @staticmethod
+    def _checked_hits(state: PipelineState) -> tuple[list[np.ndarray], np.ndarray, np.ndarray] | None:
+        """A state's per-cloud slots, the same joined, and their hit counts, or None when it has none (older checkpoints:
+        the map's DBH then goes unweighted); raises ``StateError`` when they do not fit its clouds and coverage map."""
+        slots, hits = getattr(state, "cloud_slots", None), getattr(state, "cloud_hits", None)
+        if slots is None or hits is None or not isinstance(state.map_points, dict):
+            return None
+        slots = [np.asarray(s) for s in slots]
+        joined = np.concatenate(slots) if slots else np.zeros(0, np.int64)
+        n_slots = len(state.map_points["keys_by_id"]) * VoxelSet.SLOTS_PER_ROW
+        if len(slots) != len(state.clouds) or any(len(s) != len(c) for s, (_, c) in zip(slots, state.clouds)) \
+                or len(joined) != len(hits) or (len(joined) and int(joined.max()) >= n_slots):
+            raise StateError("the checkpoint's map hit counts do not match its clouds and coverage map")
+        return slots, joined, np.asarray(hits, np.uint8)
 
     def restore(self, state: PipelineState) -> None:
         """Resume from ``state()`` of a pipeline with the same mode; raises ``StateError`` otherwise."""
@@ -321,6 +349,7 @@ class Pipeline:
             raise StateError("the checkpoint is not a pipeline state of this version")
         if state.mode != self.config.slam.mode:
             raise StateError(f"the checkpoint was made in {state.mode} mode, this pipeline runs {self.config.slam.mode} mode")
+        hits = self._checked_hits(state)
         if isinstance(self.backend, OdometryBackend):
             stamps, poses = state.backend
             self.backend = OdometryBackend()
@@ -342,7 +371,10 @@ class Pipeline:
             self.map = self._empty_map()
             self.map.insert(state.map_points)
         self._clouds = list(state.clouds)
-        self._cloud_slots = None  # the checkpoint keeps no hits: the map's DBH goes unweighted
+        self._cloud_slots = None  # without saved hits (an older checkpoint) the map's DBH goes unweighted
+        if hits is not None:
+            self._cloud_slots = hits[0]
+            self.map.set_hits(hits[1], hits[2])
         self._trees = list(state.trees)
         self._consecutive_fallbacks = int(state.consecutive_fallbacks)
 
@@ -364,7 +396,8 @@ class Pipeline:
 
     def map_hits(self, poses_by_stamp: dict[float, np.ndarray] | None = None) -> np.ndarray | None:
         """Per point of ``map_points(poses_by_stamp)`` (M,) unsigned ints: how many points of the scans fell in its 2 cm voxel
-        (in its block's pass, graph mode; placed with the front end's poses), or None when unknown (after a restore)."""
+        (in its block's pass, graph mode; placed with the front end's poses), or None when unknown (after a restore from a
+        checkpoint that kept no hits)."""
         if not self._keep_clouds:
             return self.map.hits()
         if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):

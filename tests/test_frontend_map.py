@@ -82,6 +82,32 @@ def test_voxel_set_reports_exactly_one_fresh_point_per_new_voxel():
     assert len(again) == len(vs) == len(all_keys) + len(np.unique(voxel_keys(shifted, 0.05)))
 
 
+
+def test_voxel_set_index_of_recent_blocks_merges_without_changing_anything():
+    """A set whose index of recent blocks merges into the main one every few blocks answers every insert (first points,
+    fresh flags, slots, hits) exactly as one whose recent index never merges, over new blocks, revisits, second passes
+    after a gap (rows moved in either index) and a checkpoint."""
+    rng = np.random.default_rng(21)
+    often, never = VoxelSet(0.02, revisit_s=30.0), VoxelSet(0.02, revisit_s=30.0)
+    often.RECENT_BLOCKS, never.RECENT_BLOCKS = 4, 1 << 30
+    centres = rng.uniform(-3.0, 3.0, (40, 3))
+    second_pass = 0
+    for step in range(120):
+        stamp = float(step) if step < 60 else 100.0 + step  # a 40 s gap: the blocks seen again start a second pass
+        batch = (centres[rng.integers(0, 40, 3)][:, None, :] + rng.normal(0.0, 0.15, (3, 400, 3))).reshape(-1, 3)
+        a, b = often.insert(batch, stamp, with_slots=True), never.insert(batch, stamp, with_slots=True)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(often.hits(a[2]), never.hits(b[2]))
+        second_pass += int(a[1].sum()) if step == 60 else 0
+        if step == 90:  # a checkpoint: the restored set has one sorted index, and goes on merging
+            often = VoxelSet.from_state(pickle.loads(pickle.dumps(often.state())), revisit_s=30.0)
+            often.RECENT_BLOCKS = 4
+            every_slot = np.arange(often._n_blocks * VoxelSet.SLOTS_PER_ROW)
+            often.set_hits(every_slot, never.hits(every_slot))  # its counts put back, as a pipeline's restore does
+    assert second_pass > 0 and len(often) == len(never) and often._n_blocks == never._n_blocks
+    assert len(often._recent_keys) < len(often._block_keys) and len(never._block_keys) == 0  # merged / never merged
+
 def test_voxel_set_blocks_meet_at_negative_coordinates():
     """Voxels on both sides of 0 and of block edges (16 cm) fall in different blocks and are all kept apart."""
     grid = np.stack(np.meshgrid(*[np.arange(-0.2, 0.2, 0.02) + 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)

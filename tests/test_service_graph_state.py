@@ -105,3 +105,48 @@ def test_clouds_are_written_once_and_rewritten_for_another_map(tmp_path):
     again = ServiceState(tmp_path)
     assert [s for s, _ in again.load().pipeline_state.clouds] == [10.0]
     again.close()
+
+
+def _checkpointed(config, anchor, events, tmp_path) -> Pipeline:
+    """A pipeline that mapped the first half of ``events``, checkpointed through the state file and restored into a new one."""
+    half = len(events) // 2
+    first = _run(config, anchor, events[:half])
+    state = ServiceState(tmp_path)
+    state.checkpoint(first.state(), stamp=events[half - 1][1], meta={"seq": 0})
+    state.close()
+    resumed = Pipeline(config, anchor=anchor)
+    resumed.restore(ServiceState(tmp_path).load().pipeline_state)
+    return resumed
+
+
+def test_a_resumed_graph_run_keeps_the_map_hits_and_gives_the_same_dbh(drive, tmp_path):
+    """The map's hit counts (what the DBH fit weights by) survive a checkpoint: a run resumed half way ends with the same
+    hits per map point as the uninterrupted run, so the same weighted DBH per tree."""
+    config, events, anchor = drive
+    straight = _run(config, anchor, events).finish()
+    resumed = _run(config, anchor, events[len(events) // 2:], _checkpointed(config, anchor, events, tmp_path)).finish()
+    assert straight.map_hits is not None and straight.map_hits.max() > 1  # weighted: some voxel stands for several returns
+    assert resumed.map_hits is not None
+    np.testing.assert_array_equal(resumed.map_hits, straight.map_hits)
+    assert len(straight.tree_estimates) >= 5
+    assert [t.tree_id for t in resumed.tree_estimates] == [t.tree_id for t in straight.tree_estimates]
+    for a, b in zip(resumed.tree_estimates, straight.tree_estimates):
+        assert a.dbh_m == pytest.approx(b.dbh_m, abs=1e-4, nan_ok=True) and a.status == b.status
+
+
+def test_an_older_checkpoint_without_hits_still_restores(drive, tmp_path):
+    """A checkpoint written before the hits were saved (no ``cloud_slots``/``cloud_hits``) restores; its map goes unweighted."""
+    config, events, anchor = drive
+    first = _run(config, anchor, events[: len(events) // 2])
+    torn = first.state()
+    torn.cloud_hits = torn.cloud_hits[:-1]  # hits that do not fit the clouds: refused before anything is restored
+    untouched = Pipeline(config, anchor=anchor)
+    with pytest.raises(StateError, match="hit counts"):
+        untouched.restore(torn)
+    assert len(untouched.backend.inputs) == 0 and untouched.counters["scans"] == 0
+    old = first.state()
+    del old.__dict__["cloud_slots"], old.__dict__["cloud_hits"]  # what unpickling an older state gives
+    resumed = Pipeline(config, anchor=anchor)
+    resumed.restore(old)
+    _run(config, anchor, events[len(events) // 2:], resumed)
+    assert resumed.map_hits() is None and len(resumed.map_points()) > 0

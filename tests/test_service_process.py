@@ -18,6 +18,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from service.core import ServiceCore
 from service.replay import feed_events, make_pipeline
 from service.state import ServiceState
@@ -221,13 +223,16 @@ def test_the_child_writes_its_checkpoints_while_it_maps(tmp_path):
         assert first.pipeline_state.counters["scans"] == 11
         last = pipeline.run(checkpoint_to, folder, events[-1][1], {"id_offset": 7}, True)  # at stop: written before it returns
         assert last["error"] is None
-        clouds = pipeline.state().clouds
+        state = pipeline.state()
+        clouds, slots = state.clouds, state.cloud_slots
     second = ServiceState(folder)
     stored = second.load()
     assert stored.meta["checkpoint_clouds"] == len(clouds) > n_first
     assert [s for s, _ in stored.pipeline_state.clouds] == [s for s, _ in clouds]
     blob_bytes = second._db.execute("SELECT length(state) FROM pipeline").fetchone()[0]
-    assert stored.meta["checkpoint_bytes"] == blob_bytes + sum(c.nbytes for _, c in clouds[n_first:])  # only the new clouds
+    new_bytes = sum(c.nbytes for _, c in clouds[n_first:]) + sum(s.nbytes for s in slots[n_first:])
+    assert stored.meta["checkpoint_bytes"] == blob_bytes + new_bytes  # only the new clouds and their hit slots
+    assert all(np.array_equal(a, b) for a, b in zip(stored.pipeline_state.cloud_slots, slots))
     # a checkpoint cut short after its cloud chunks (a kill -9): the stored one still loads as it was
     second._write_clouds(clouds + [(1e9, clouds[0][1])], chunk_bytes=1)
     second.close()
