@@ -64,7 +64,8 @@ def make_dbh_detector(config: Any) -> TrunkDetector:
             return []
         return [TrunkDetection(point_base=np.asarray(d.center, float), radius=float(d.radius_m),
                                covariance_xy=np.asarray(d.position_covariance, float)[:2, :2],
-                               height_above_ground=float(d.center[2] - d.z_ground))
+                               height_above_ground=float(d.center[2] - d.z_ground), n_points=int(d.n_points),
+                               arc_deg=float(d.arc_deg), rms_m=float(d.rms_m))
                 for d in found]
 
     return detect

@@ -28,13 +28,18 @@ class TrunkDetection:
     ``point_base`` (3,) metres: a point of the trunk axis in the base frame
     (at breast height when the detector knows the ground); ``radius`` metres;
     ``covariance_xy`` (2,2) m^2 of the axis position in the base frame, or
-    None; ``height_above_ground`` metres of ``point_base`` when known.
+    None; ``height_above_ground`` metres of ``point_base`` when known. The fit's quality when the detector
+    gives it: ``n_points`` the cylinder's inliers, ``arc_deg`` their angular coverage around the axis (degrees),
+    ``rms_m`` the fit's rms residual (metres).
     """
 
     point_base: np.ndarray
     radius: float
     covariance_xy: np.ndarray | None = None
     height_above_ground: float | None = None
+    n_points: int | None = None
+    arc_deg: float | None = None
+    rms_m: float | None = None
 
 
 TrunkDetector = Callable[[np.ndarray, float], list[TrunkDetection]]
