@@ -14,7 +14,8 @@ For a Gaussian error with an honest sigma, 68.3 % of |error| fall within 1 sigma
   same scoring: most stems are seen from one side only;
 * SLAM maps: ``treeslam simulate --site S --seed N --speed 1.0 --duration 30`` then ``treeslam map``
   anchored on the truth (graph mode, the default), cached under ``runs/cache/dbh_sigma_slam_S_seedN``;
-  the DBH of the map is recomputed with the current code (``slam.trees.trees_on_map``: DTM,
+  the DBH of the map is recomputed with the current code, weighted by the map's hit counts as ``treeslam map``
+  does (``slam.trees.trees_on_map``: DTM,
   automatic trunk detection, the default method), and matched to the truth within 0.5 m.
 
 The sigma model's constants (``dbh.model_error_ratio``, ``dbh.out_of_roundness``: Gaussian maximum
@@ -133,8 +134,8 @@ def slam_row(site: str, seed: int) -> tuple:
     from treeslam.tum import read_tum
 
     base = slam_map(site, seed)
-    points = read_map(base / "map" / "map.ply").points
-    _, estimates = trees_on_map(points, load_config())
+    cloud = read_map(base / "map" / "map.ply")
+    _, estimates = trees_on_map(cloud.points, load_config(), weights=cloud.weights)  # as `treeslam map` scores it
     truth = read_truth_csv(base / "sim" / "truth" / "trees.csv")
     truth_xy = np.column_stack([truth["x"], truth["y"]])
     truth_dbh = truth["dbh_m"]
