@@ -191,11 +191,6 @@ slam:
       ambiguity_ratio: 1.5
       ransac_iterations: 300
       max_correction_m: 10.0
-      vertical_closure: false
-      vertical_sigma_m: 0.03
-      vertical_min_trunks: 3
-      vertical_max_spread_m: 0.05
-      vertical_max_correction_m: 1.0
     isam2:
       relinearize_threshold: 0.1
       relinearize_skip: 10

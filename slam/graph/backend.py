@@ -33,8 +33,7 @@ from scipy.spatial.transform import Rotation
 from slam.frame import Frame, FrameResult
 from slam.graph.batch import BatchResult, FactorLog
 from slam.graph.config import GraphConfig
-from slam.graph.factors import (between_pose_factor, height_difference_factor, landmark_merge_factor,
-                                scaled_between_factor, trunk_factor)
+from slam.graph.factors import between_pose_factor, landmark_merge_factor, scaled_between_factor, trunk_factor
 from slam.graph.imu import ImuBuffer, bridge_poses, imu_factor, predict
 from slam.graph.landmarks import Landmark, LandmarkMap, Observation, TrunkDetection, TrunkDetector
 from slam.graph.loop import match_constellation
@@ -168,7 +167,6 @@ class GraphBackend:
         self._imu_inconsistent_run = 0
         self._imu_disabled_reason = ""
         self._last_loop_kf = -10**9
-        self._kf_guess_z: dict[int, float] = {}  # keyframe -> height of its pose guess (m): _vertical_closure
         self._roll_pitch_anchored = False
         self._icp_scale_in_graph = False
         self._icp_scale_origin = np.zeros(3)  # front-end position where S(0) entered (drift model's scale origin)
@@ -630,66 +628,6 @@ class GraphBackend:
         return {keep for keep, _ in pairs}
 
     def _try_loop_closure(self, k: int, guess: np.ndarray, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> bool:
-        """Close loops through trees: the constellation match (in the plane), then the height of the revisited trunks."""
-        self._kf_guess_z[k] = float(guess[2, 3])
-        closed = self._constellation_closure(k, guess, graph, values)
-        if self.config.loop.vertical_closure:
-            self._vertical_closure(k, graph)
-        return closed
-
-    def _vertical_closure(self, k: int, graph: gtsam.NonlinearFactorGraph) -> None:
-        """A height factor between X(k) and an old keyframe when X(k) sights trunks again after a break.
-
-        The trunk factors are 2D: a height drift (a constant pitch error of 0.6 mrad climbs 0.6 mm per metre) goes
-        through a revisit unseen. A trunk is revisited at k when its sightings before k stopped for more than
-        ``min_keyframe_gap`` keyframes; each sighting holds the ground under its trunk relative to its keyframe's
-        height (``Observation.z_ground`` minus the keyframe's pose guess), so the old keyframe j that saw most of
-        the revisited trunks and X(k) differ in height by the median over their common trunks of rel_j - rel_k. One
-        robust factor per keyframe (``factors.height_difference_factor``, ``NoiseModels.vertical_closure``): between
-        X(j) and X(k), or on X(k) alone against X(j)'s frozen height when X(j) has left the window; refused when the
-        trunks disagree or the correction is implausible.
-        """
-        loop = self.config.loop
-        rel: dict[int, dict[int, float]] = {}  # old keyframe -> {trunk: its ground relative to that keyframe's height}
-        rel_k: dict[int, float] = {}  # the same at k
-        for lm in self.landmarks.active():
-            if lm.last_keyframe != k or lm.first_keyframe >= k - loop.min_keyframe_gap:
-                continue
-            kfs = np.unique([o.keyframe for o in lm.observations])
-            breaks = np.flatnonzero(np.diff(kfs) > loop.min_keyframe_gap)
-            if not len(breaks):
-                continue  # seen all along: not a revisit
-            last_old = kfs[breaks[-1]]
-            for o in lm.observations:
-                if np.isfinite(o.z_ground) and o.keyframe in self._kf_guess_z and (o.keyframe <= last_old or o.keyframe == k):
-                    ground = o.z_ground - self._kf_guess_z[o.keyframe]
-                    if o.keyframe == k:
-                        rel_k[lm.landmark_id] = ground
-                    else:
-                        rel.setdefault(o.keyframe, {})[lm.landmark_id] = ground
-        rel = {j: {i: g for i, g in trunks.items() if i in rel_k} for j, trunks in rel.items()}
-        if not rel or max(len(t) for t in rel.values()) < loop.vertical_min_trunks:
-            return
-        # the old keyframe with most common trunks (the latest on ties); the one nearest X(k) among those with enough
-        # of them made maple's heights worse (APE 1.80 -> 3.03 cm against 1.68 cm with this one; docs/slam-graph.md)
-        j = max(rel, key=lambda j: (len(rel[j]), j))
-        offsets = np.array([g - rel_k[i] for i, g in rel[j].items()])  # z_k - z_j per common trunk
-        delta = float(np.median(offsets))
-        if float(np.median(np.abs(offsets - delta))) > loop.vertical_max_spread_m:
-            self._skip("loop", "vertical_trunks_disagree")
-            return
-        z_j = float(self._kf_opt[j][2, 3])
-        if abs(z_j + delta - self._kf_guess_z[k]) > loop.vertical_max_correction_m:
-            self._skip("loop", "vertical_correction_too_large")
-            return
-        live = j >= self._first_live_kf
-        graph.add(height_difference_factor(X(j) if live else None, X(k), delta, self.noise.vertical_closure(), z_a=z_j))
-        self.counters["loop_vertical_factors"] += 1
-        log.debug("height factor X(%d)-X(%d)%s: %d trunks, %+.3f m, correction %+.3f m", j, k, "" if live else " (frozen)",
-                  len(offsets), delta, z_j + delta - self._kf_guess_z[k])
-
-    def _constellation_closure(self, k: int, guess: np.ndarray, graph: gtsam.NonlinearFactorGraph,
-                               values: gtsam.Values) -> bool:
         """Match recently created landmarks against old ones near the vehicle; merge the verified pairs."""
         loop = self.config.loop
         lmap = self.landmarks

@@ -139,20 +139,6 @@ class LoopConfig(StrictModel):
     """Trunk-pair hypotheses drawn per attempt."""
     max_correction_m: float = Field(10.0, gt=0)
     """Largest drift a closure may correct, metres (a larger shift is rejected as implausible)."""
-    vertical_closure: bool = False
-    """Close loops in height too: a keyframe that sights trunks again after a break of more than ``min_keyframe_gap``
-    keyframes gets a height factor from the ground under them (the trunk factors are 2D and cannot see a height
-    drift). Off by default: on the sloped mature loop the ground under the trunks measured the height differences
-    2.9 cm low (rms 3.4 cm), worse than the graph's own heights there (APE 0.52 -> 0.86 cm), while maple gained only
-    1.80 -> 1.68 cm (docs/slam-graph.md, "Maple: the revisit is re-associated; what stays open is the height")."""
-    vertical_sigma_m: float = Field(0.03, gt=0)
-    """Sigma of one keyframe's height factor (the median over its revisited trunks), metres."""
-    vertical_min_trunks: int = Field(3, ge=1)
-    """Revisited trunks a keyframe needs for a height factor."""
-    vertical_max_spread_m: float = Field(0.05, gt=0)
-    """Largest median absolute deviation of the revisited trunks' height offsets, metres (else no factor)."""
-    vertical_max_correction_m: float = Field(1.0, gt=0)
-    """Largest height correction a factor may ask for, metres (a larger one is refused as a wrong association)."""
 
 
 class Isam2Config(StrictModel):

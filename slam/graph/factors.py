@@ -141,39 +141,3 @@ def scaled_between_factor(key_a: int, key_b: int, scale_key: int, T_a_b: np.ndar
 def landmark_merge_factor(key_keep: int, key_merged: int, noise: gtsam.noiseModel.Base) -> gtsam.BetweenFactorPoint2:
     """Two landmark keys are the same trunk: their positions are equal (a loop-closing constraint)."""
     return gtsam.BetweenFactorPoint2(key_keep, key_merged, np.zeros(2), noise)
-
-
-def height_difference_error(pose_a: gtsam.Pose3 | None, pose_b: gtsam.Pose3, delta_m: float,
-                            z_a: float = 0.0) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Error (1,) of a measured world height difference ``z_b - z_a = delta_m`` (m) of two poses, and its Jacobians
-    wrt pose a (1x6; None without pose a, whose height is then the constant ``z_a``) and pose b (1x6).
-
-    ``e = t_b,z - t_a,z - delta``; with the right perturbation ``t' = t + R v``: ``de/dv_b = R_b[2, :]``,
-    ``de/dv_a = -R_a[2, :]``, nothing from the rotations.
-    """
-    R_b = pose_b.rotation().matrix()
-    height_a = z_a if pose_a is None else float(pose_a.translation()[2])
-    error = np.array([float(pose_b.translation()[2]) - height_a - delta_m])
-    J_b = np.r_[np.zeros(3), R_b[2]].reshape(1, 6)
-    J_a = None if pose_a is None else np.r_[np.zeros(3), -pose_a.rotation().matrix()[2]].reshape(1, 6)
-    return error, J_a, J_b
-
-
-def _height_difference_error_function(delta_m: float, z_a: float, this: gtsam.CustomFactor, values: gtsam.Values,
-                                      jacobians) -> np.ndarray:
-    keys = this.keys()
-    pose_a = values.atPose3(keys[0]) if len(keys) == 2 else None
-    error, J_a, J_b = height_difference_error(pose_a, values.atPose3(keys[-1]), delta_m, z_a)
-    if jacobians is not None:
-        if J_a is not None:
-            jacobians[0] = J_a
-        jacobians[len(keys) - 1] = J_b
-    return error
-
-
-def height_difference_factor(key_a: int | None, key_b: int, delta_m: float, noise: gtsam.noiseModel.Base,
-                             z_a: float = 0.0) -> gtsam.CustomFactor:
-    """Pose ``key_b`` stands ``delta_m`` metres above pose ``key_a`` in the world (a loop closure in height); without
-    ``key_a`` (its pose marginalised) ``delta_m`` above the fixed height ``z_a`` (m)."""
-    keys = [key_b] if key_a is None else [key_a, key_b]
-    return gtsam.CustomFactor(noise, keys, partial(_height_difference_error_function, float(delta_m), float(z_a)))

@@ -118,11 +118,6 @@ class NoiseModels:
             kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(k)
         return gtsam.noiseModel.Robust.Create(kernel, base)
 
-    def vertical_closure(self) -> gtsam.noiseModel.Base:
-        """A keyframe's height factor from revisited trunks (``factors.height_difference_factor``): ``vertical_sigma_m``
-        in the robust kernel."""
-        return self.robust(gtsam.noiseModel.Isotropic.Sigma(1, self.config.loop.vertical_sigma_m))
-
     def landmark_covariance(self, covariance_xy: np.ndarray | None, point_base: np.ndarray | None = None) -> np.ndarray:
         """A detection's 2x2 position covariance (m^2) plus the configured floor.
 
