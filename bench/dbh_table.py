@@ -96,6 +96,12 @@ NOTES = """
   C_NLS / C_NLSN then solve the bias-corrected score from the geometric solution (`dbh.fit.debias_cylinders`), with the
   rays from per-point viewpoints when given, else placed from the arc the sub-slice covers; see "Range noise along
   the rays" below.
+* **Point weights (ours, optional: `estimate_trees(..., weights=(N,))`, a PLY map's `hits` property)**: a thinned
+  map's point stands for every return that fell in its voxel; with weights the Hyper moments, C_NLS / C_NLSN
+  residuals and the range-noise correction count a point of weight k as k points (tested against the points
+  repeated), and the consensus refreshes re-centre RANSAC's window on the weighted fit; RANSAC, the shell thickness
+  and the plausibility tests count points. Without weights every result is bit-for-bit the unweighted library's.
+  Why treeslam's map needs it: see `docs/slam-graph.md`, "Hit counts per map voxel".
 * **Voting**: V_median / V_mean of the sub-slice diameters.
 * **Plausibility (ours, not the paper's)**: a cylinder is rejected when it leans more than 35 deg, when more than
   a quarter of its inliers' count lies well inside it, or when its diameter exceeds 2 m; a tree is fit_failed
@@ -103,6 +109,31 @@ NOTES = """
 * **dbh_sigma_m**: sqrt(stat^2 + model^2 + shape^2 + map^2): the sub-slice spread with Student's t and the fits'
   own errors, 0.3 x the RMS residual, the out-of-roundness a partial arc cannot see, and the shell thickness beyond
   the sensor's (map error); see "dbh_sigma_m: the model" below.
+
+## Provenance
+
+The figures above come from one run of the bench command on a clean clone of main efcd90c, 15 Dec 2026 09:37-11:09 UTC,
+with the slices re-cut by the current DTM from the cached truth-pose maps; other jobs shared the 2 cores (load 4-9), so the
+grid's 5464 s (5.2 s per batched fit of the 240 trees) is a loaded figure (the first landing's grid, on older code at a
+similar load, took 3114 s). The DBH library (`dbh/`) has not changed since. Rerunning the bench command regenerates this
+page with the current code (`--quick`, a reduced grid, for a smoke run).
+
+## Reading the table
+
+* The simulated maps are perfectly localised and the simulator's range noise is small, so errors are about ten
+  times below the paper's (real ICP maps with localisation drift, bark roughness, wind). The ranking of the
+  methods agrees with the paper: A_N + C_NLS has the lowest RMSE (0.35 cm with V_median, 0.34 with V_mean),
+  plain A_LLS the highest (0.66 / 0.72), and C_NLS/C_NLSN beat the circle-only methods.
+* All methods share a small negative bias (-0.19 to -0.54 cm): the truth is the tape DBH (convex-hull perimeter
+  of the stem mesh / pi), which runs over the ridges of the surface, while least-squares fits run through it.
+  The `model_error_ratio` term of dbh_sigma_m stands for this (it widens sigma; it does not remove the bias).
+* V_median beats V_mean for the A_LLS methods (0.66 vs 0.72, 0.40 vs 0.41, 0.43 vs 0.51 cm, with fewer failures:
+  0.83 against 9.17 % for A_LLS + C_NLS), ties for A_N + C_NLSN (0.41), and is a hair worse for A_N (0.52 vs 0.51 cm)
+  and A_N + C_NLS (0.35 vs 0.34 cm). As in the paper, V_mean's best setting is n_cyls = 1 for the A_LLS methods
+  (and A_N + C_NLSN), but not for A_N and A_N + C_NLS (4 and 3).
+* The paper's best setting (A_N + C_NLS, h 60 cm, n_cyls 5, eps 2 cm, our default) gives 0.41 / -0.29 cm here, close
+  to the grid's best for that method (0.35 / -0.19 cm at n_cyls 2, eps 3 cm), and 70.0 % of its errors fall within
+  1 sigma (97.5 % within 2).
 
 ## dbh_sigma_m: the model, its calibration, and its coverage (issue 3)
 
@@ -152,7 +183,8 @@ the A_N restart below, which moves a few trees by a few mm; the SLAM before/afte
 turned a refused tree into an ok one, or the reverse.) A Gaussian gives
 68.3 % / 95.4 % / 0.674.
 
-What sigma still does not see: a **bias** that no per-tree observable reveals. On maple (rough bark: 3.5-6 mm relief
+(The table and the paragraph below predate the range-noise correction; its figures, and the new coverage, are in
+"Range noise along the rays" at the end of this page.) What sigma still does not see: a **bias** that no per-tree observable reveals. On maple (rough bark: 3.5-6 mm relief
 against 0.8 mm for fir) the fit sits 0.55-0.64 cm under the tape on full loops, and on one-sided 30 s drives every
 site sits -0.4 to -0.9 cm (-4 to -5 % of the DBH) under it; it is not the DTM (within +0.2 to +0.8 cm of the truth
 at the stems on those drives). A mean error is not a standard deviation: those rows stay under 68 % (43-53 %) even
@@ -160,6 +192,30 @@ though 2 sigma covers about 90 %. An angular-bin estimate of the bark relief fro
 from fir under the simulator's 2 cm range noise, so it is not in the model. The regression test
 (`tests/test_dbh_sigma.py`, a 20 s young drive, seed 3) asserts 55-85 % within 1 sigma and >= 93 % within 2 sigma:
 71 % / 98 % today, 60 % / 90 % with the old sigma.
+
+**Coverage today, and why sigma errs wide on SLAM maps** (15 Dec 10:23-10:33 UTC, load 6-7, clean clone of main efcd90c:
+`nice -n 10 .venv/bin/python bench/dbh_sigma.py`, its SLAM maps re-made by today's `treeslam map` and scored weighted by their
+hit counts; then `nice -n 10 .venv/bin/python bench/dbh_sigma_map.py`). Within 1 / 2 sigma, calibration seed / held out:
+truth-pose loops 68.3 / 70.4 % and 97.5 / 95.0 %; one-sided 30 s truth-pose drives 67.9 / 63.6 % and 94.0 / 94.2 %; SLAM maps
+(graph mode, 30 s at 1 m/s) 90.9 % (mature seed 1, 33 trees, RMSE 0.58 cm) / 95.0 % (mixed seed 2, 40 trees, RMSE 0.64 cm)
+and 100 / 100 %. So on truth-pose maps sigma is calibrated, and on the graph's maps it is about twice too wide (median 1.24 /
+1.39 cm): those maps became three times more accurate after the calibration (mature seed 1: RMSE 1.82 -> 0.58 cm), but
+their stems' shells stayed 1.1-1.2 cm beyond the sensor's, and the map term reads that as error. `bench/dbh_sigma_map.py`
+splits each sigma into the map term and the rest, on the graph maps and on ICP-only maps of the same bags:
+
+| map | split | trees | RMSE cm | median rest cm | median map term cm | corr(abs error, map term) | within 1 / 2 sigma, ratio 1 | same, ratio 0.42 |
+|---|---|---|---|---|---|---|---|---|
+| mature seed 1, graph | calibration | 33 | 0.58 | 0.48 | 1.11 | -0.09 | 91 / 100 % | 85 / 100 % |
+| mature seed 1, icp | calibration | 31 | 1.32 | 0.54 | 1.85 | -0.29 | 81 / 100 % | 58 / 84 % |
+| mixed seed 2, graph | held out | 40 | 0.64 | 0.52 | 1.18 | -0.14 | 95 / 100 % | 78 / 100 % |
+| mixed seed 2, icp | held out | 38 | 1.08 | 0.56 | 1.45 | -0.33 | 82 / 100 % | 53 / 84 % |
+
+Per tree the shell does not predict the error (the correlations are negative); it tells a worse map from a better one.
+The ratio of maximum likelihood on the calibration maps (0.42 instead of 1) would bring the graph's maps to 78-85 %
+but leave the ICP-only maps at 53-58 % within 1 sigma, whose errors are mostly a shared bias that no per-tree sigma can
+see. The ratio stays 1 (`dbh.estimate.MAP_ERROR_RATIO`): on SLAM maps sigma errs wide, not narrow. A map term that
+follows the error per tree needs a per-tree observable of misregistration (a doubled surface rather than a thick one);
+not built.
 
 ## Cylinder fits against the Cramer-Rao bound (issue 3's 90-360 degree check)
 
@@ -195,6 +251,128 @@ from the A_LLS axis (normals computed for those sets only) and the cylinder with
 Trunk detection (`dbh/segment.py`) does not use the restart. The 12 cm sub-slices of the default (n_cyls 5, h 60 cm)
 smear a 6-degree lean by 1.3 cm only; on the simulated maps the restart moved RMSE and bias by at most 0.03 cm per
 site (`bench/dbh_sigma.py`, with and without it).
+
+## Range noise along the rays: the one-sided bias and its correction
+
+**Mechanism.** A lidar's range error lies along the ray, not along the surface normal. Where a ray meets a stem
+at incidence phi, a range error delta moves the point by delta cos(phi) radially and delta sin(phi) tangentially;
+near a silhouette (phi -> 90 deg) it is almost all tangential. The geometric fit solves sum d_i grad d_i = 0
+(d_i the radial residual), and at the true cylinder that score no longer has zero mean: a tangential displacement
+puts a point delta^2 sin^2(phi) / 2r outside the surface, and the tangential-radial coupling (the derivative of the
+normal with the position, times sigma^2 cos(phi) sin(phi)) pulls the centre toward the sensor. On a full circle the
+two effects average out; on a half arc the centre and the radius are strongly correlated and both come out as a
+too-small radius, about -2.2 sigma^2 / r (second order in sigma / r, so independent of the number of points: a
+consistency error, not a small-sample one). It is not the outlier rejection (wider eps makes it worse: less
+trimming, more of the untrimmed bias) and not the tilt freedom (the circle-only fit has it too).
+
+**Controlled experiment** (`nice -n 10 .venv/bin/python bench/dbh_raynoise.py`, exact half cylinders seen from 6 m,
+100 sets of 600 points, no trimming; the same Gaussian noise along the rays, along the normals, or isotropic;
+mean radius error, mm):
+
+| noise | r cm | sigma cm | predicted | geometric fit | corrected, viewpoints | corrected, arc | corrected, arc, sigma estimated |
+|---|---|---|---|---|---|---|---|
+| rays | 8 | 0.5 | -0.69 | -0.67 | +0.13 | +0.13 | +0.13 |
+| rays | 8 | 1.0 | -2.75 | -2.99 | +0.04 | +0.08 | +0.05 |
+| rays | 8 | 2.0 | -11.00 | -10.08 | +1.96 | +3.66 | +3.77 |
+| rays | 15 | 0.5 | -0.37 | -0.46 | -0.02 | -0.01 | -0.02 |
+| rays | 15 | 1.0 | -1.47 | -1.72 | -0.00 | +0.02 | -0.02 |
+| rays | 15 | 2.0 | -5.87 | -6.05 | +0.65 | +0.78 | +0.73 |
+| normals | 15 | 1.0 | | +0.30 | +2.25 | +2.28 | +3.27 |
+| normals | 15 | 2.0 | | +0.58 | +11.24 | +11.36 | +17.67 |
+| isotropic | 15 | 1.0 | | +0.24 | +2.12 | +2.14 | +3.08 |
+| isotropic | 15 | 2.0 | | +0.92 | +9.53 | +9.60 | +14.54 |
+
+Noise along the normals leaves the geometric fit unbiased: the bias is the direction of the noise. The rows with
+normal or isotropic noise (the full table has r = 8 cm too) also show the correction's limit: it assumes the
+residual scatter is range noise along the rays and overcorrects when it is not (see "Limits" below). At
+sigma / r = 0.25 (r 8 cm, sigma 2 cm) the second-order correction leaves +2 to +4 mm.
+
+**The fix** (`dbh.noise_correction`, default on; C_NLS and C_NLSN): after the geometric fit, `dbh.fit.debias_cylinders`
+solves the corrected score sum_i (d_i grad d_i - b_i) = 0 by four Gauss-Newton steps, b_i = E[d_i grad d_i] under
+each point's noise covariance, by three-point Gauss-Hermite quadrature along the covariance's square-root factors
+(exact to second order, and it carries all five cylinder parameters, tilt included). The covariance:
+
+* with per-point viewpoints (`estimate_trees(..., viewpoints=(N, 3))`, `select_slices(..., viewpoints=)`): the ray of
+  each point (`dbh.fit.ray_noise_factors`);
+* without them (`treeslam dbh --map FILE`): placed from the arc the sub-slice's inliers cover (`dbh.fit.arc_noise_factors`).
+  Far viewers at azimuth w see the half circle |u - w| < 90 deg, so an arc from u0 to u1 was seen from [u0 + 90, u1 - 90]
+  (its mid-angle when it covers less than 180 deg); each point's covariance is the mean of v vT over the viewers that see
+  it, weighted by cos(u - w) (the density of returns). Only sub-slices that look like one arc are corrected: the largest
+  angular gap at least `noise_min_gap_deg` (60) and at least twice the next (two opposite views leave two similar gaps
+  at the flanks, which this model would misplace); stems seen all around are left alone, as their bias is small.
+
+sigma is `dbh.range_noise_m`, or by default estimated per sub-slice from its residuals: sum d_i^2 = sum sigma^2
+|F_i^T n_i|^2 x the variance ratio of a Gaussian truncated at RANSAC's eps (`dbh.fit.estimate_range_noise`; eps = 2 cm
+is about sigma on the HDL-32, so the untruncated estimate is 30 % low). A sub-slice keeps its geometric fit when its
+sigma exceeds 0.4 r (beyond the second-order expansion; `MAX_NOISE_RADIUS_RATIO`) or the radius would move by more than
+2 sigma. The estimated sigma serves the SLAM maps better than the sensor's 2 cm (their shells are thicker). Cost
+(`fit_slices`, median of 5, correction off -> on, same run, load 5-6 on the shared 2-core machine): 218 trees of the
+seed-1 30 s drives 5.07 -> 6.50 s (x 1.28); 240 trees of the seed-1 loops 6.93 -> 7.11 s and 4.52 -> 5.63 s in two
+runs (x 1.03-1.25: only one-arc sub-slices are refitted).
+
+**One-sided bench** (`nice -n 10 .venv/bin/python bench/dbh_onesided.py`: 300 ray-cast stems, DBH 12-40 cm, seed 1;
+bias / RMSE, cm; "before" is the same code with `noise_correction: false`, the method before this change; with the
+earlier 60-tree run the before figures were -0.18, -0.53, -1.07 one-sided and -0.13 two-sided):
+
+| views | range noise | before (geometric fit) | after: default (no viewpoints) | after: with viewpoints |
+|---|---|---|---|---|
+| one side | 0.5 cm | -0.10 / 0.39 | +0.02 / 0.39 | +0.02 / 0.39 |
+| one side | 1 cm | -0.40 / 0.84 | +0.16 / 0.85 | +0.14 / 0.85 |
+| one side | 2 cm (HDL-32) | -1.30 / 2.11 | -0.07 / 2.09 | -0.21 / 1.96 |
+| two sides | 0.5 cm | -0.02 / 0.08 | -0.02 / 0.08 | -0.02 / 0.08 |
+| two sides | 1 cm | -0.04 / 0.16 | -0.04 / 0.16 | -0.04 / 0.16 |
+| two sides | 2 cm | -0.15 / 0.42 | -0.17 / 0.42 | -0.16 / 0.44 |
+| four sides | 0.5 cm | -0.01 / 0.05 | -0.01 / 0.05 | -0.01 / 0.05 |
+| four sides | 1 cm | -0.02 / 0.10 | -0.02 / 0.10 | -0.04 / 0.11 |
+| four sides | 2 cm | -0.11 / 0.30 | -0.11 / 0.30 | -0.17 / 0.34 |
+
+One side, 2 cm: n_cyls 1 +0.18 / 2.08 (before -1.35 / 1.93); eps 4 cm +0.06 / 1.75 (before -1.58 / 2.06); with the
+sensor's sigma fixed at 2 cm instead of estimated it overcorrects (+0.59 / 2.22; with viewpoints +0.41 / 2.21): the
+synthetic stems have only two lidar rings per 12 cm sub-slice, and the corrected score's small-sample bias is positive.
+
+**Simulated maps** (truth poses; seeds 1 and 2, the slices of `bench/dbh_table.py` and `bench/dbh_sigma.py`; default
+method; bias / RMSE, cm):
+
+| maps | trees | before | after |
+|---|---|---|---|
+| loops (stems seen from several sides) | 480 | -0.34 / 0.46 | -0.30 / 0.43 |
+| 30 s drives (mostly one side) | 427 -> 424 | -0.72 / 0.95 | -0.24 / 0.80 |
+
+Per site on the 30 s drives (seed 1 / seed 2), before -> after: young -0.69 / -0.76 -> -0.22 / -0.31, mixed -0.60 /
+-0.76 -> -0.02 / -0.18, mature -0.56 / -0.40 -> -0.14 / +0.01, maple -0.88 / -0.82 -> -0.51 / -0.27 (maple keeps
+its bark-relief bias). Three young seed-2 trees of 10-16 cm are fit_failed after (sub-slice spread 26-32 %);
+the other failures of thin stems are what `MAX_NOISE_RADIUS_RATIO` prevents (at 0.5 six trees changed status,
+without it nine).
+
+The paper's table on the seed-1 truth-pose loops (240 trees), before -> after, at each method's best setting:
+
+| method | before RMSE / bias / fail | after |
+|---|---|---|
+| A_N + C_NLS, V_median, h 60, n_cyls 5, eps 2 (default) | 0.45 / -0.33 / 0 % | 0.41 / -0.30 / 0 % |
+| A_N + C_NLS, V_median, h 60, n_cyls 4, eps 3 (best) | 0.42 / -0.29 / 0 % | 0.38 / -0.24 / 0 % |
+| A_N + C_NLS, V_mean, h 60, n_cyls 4, eps 3 (best V_mean) | 0.40 / -0.27 / 0 % | 0.36 / -0.22 / 0 % |
+| A_LLS + C_NLS, V_median, q 25, h 50, n_cyls 3, eps 3 | 0.47 / -0.32 / 0 % | 0.43 / -0.28 / 0 % |
+| A_N + C_NLSN, V_median, q 25, h 50, n_cyls 1, eps 3 | 0.59 / -0.20 / 0 % | 0.58 / -0.16 / 0 % |
+| A_LLS + C_NLSN, V_median, q 25, h 50, n_cyls 3, eps 3 | 0.50 / -0.35 / 0.42 % | 0.46 / -0.30 / 0.42 % |
+
+(The tables at the top of this page are now a grid run with the correction and every later change: default 0.41 /
+-0.29 cm there, as in the "after" column. The circle-only methods A_N and A_LLS are not corrected.)
+
+**dbh_sigma_m.** With the one-sided bias gone, `out_of_roundness` was re-fitted (Gaussian maximum likelihood over the
+eight seed-1 truth-pose maps, every map weighted alike, on the captured sub-slice results; `model_error_ratio` stays
+0.3): 0.0375 -> 0.0175 (part of the old value stood for the bias of partial arcs). `bench/dbh_sigma.py` after (pooled):
+calibration loops 70.8 % within 1 sigma / 96.7 % within 2, 30 s drives 67.9 / 94.0 %, SLAM 71.9 / 100 %; held out loops
+70.4 / 95.0 %, 30 s drives 63.6 / 94.2 %, SLAM 97.3 / 100 % (before: 73.8 / 96.7, 56.9 / 93.3, 86.5 / 100 held out).
+`tests/test_dbh_sigma.py` (young, seed 3, 20 s) now sees 87 % / 98 % (bias -0.68 -> -0.14 cm); its band is 55-90 %.
+
+**Limits.** (1) The correction assumes that range noise along the rays dominates the residual scatter; noise along the
+normals (a smeared SLAM surface, bark relief comparable to the range noise) is then overcorrected (the table above).
+On the simulated SLAM maps it still helps (graph mode, trees detected on `map.ply`, bias / RMSE cm before -> after:
+30 s at 1 m/s mature seed 1 -1.54 / 1.79 -> -1.24 / 1.62, mixed seed 2 -1.00 / 1.19 -> -0.67 / 1.10, fail rates
+unchanged; the demo's mature loop -0.43 / 1.03 -> -0.42 / 1.04). (2) Without viewpoints, stems seen from opposite sides are not corrected; their bias is -0.15 cm at 2 cm noise.
+(3) The per-keyframe trunk detections of the graph (`dbh/segment.py`) do not use it yet. (4) The demo's loop map keeps
+its -0.43 cm: its stems are seen from several sides (only a few of its sub-slices pass the one-arc test), so that bias
+is not this mechanism (truth-pose loops: -0.30 cm after, mostly maple's bark and the tape riding on the ridges).
 """
 
 
