@@ -35,6 +35,7 @@ voxels within 16 m), as the pipeline hands it to the back end. Recordings made
 before 15 Dec 01:27 UTC hold only the voxels new to the map there (and the caches of 14 Dec an older map).
 
     nice -n 10 .venv/bin/python bench/graph_eval.py --sites mature --speed 1.0
+    nice -n 10 .venv/bin/python bench/graph_eval.py --sites maple --trajectory exhaustive --duration 262  # not the loop
 """
 
 from __future__ import annotations
@@ -97,12 +98,12 @@ class RecordingBackend:
         return {}
 
 
-def record(site: str, speed: float, seed: int, duration: float | None):
+def record(site: str, speed: float, seed: int, duration: float | None, trajectory: str = "loop"):
     from sim.run import Simulation, make_config
     from slam.pipeline import Pipeline
     from treeslam.config import config_from_dict
 
-    config = make_config(site=site, trajectory="loop", speed_m_s=speed, seed=seed, duration_s=duration)
+    config = make_config(site=site, trajectory=trajectory, speed_m_s=speed, seed=seed, duration_s=duration)
     data = config.model_dump(mode="json")
     data["slam"]["mode"] = "graph"  # keeps the per-scan clouds for rebuilding maps
     config = config_from_dict(data)
@@ -172,8 +173,10 @@ def recount_hits(clouds, events, voxel: float, revisit_s: float) -> list:
             for stamp, cloud in clouds]
 
 
-def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = "", recount: bool = False):
-    """``record`` once, or load its result from the pickle ``cache`` (written when missing).
+def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = "", recount: bool = False,
+                   trajectory: str = "loop"):
+    """``record`` once, or load its result from the pickle ``cache`` (written when missing; a cache of the other
+    ``trajectory`` is refused).
 
     Returns (config, sim, pipeline, events, front_seconds, cloud_hits); a loaded pipeline only serves ``map_points``;
     ``cloud_hits`` per cloud of ``pipeline._clouds``, its points' hit counts (``recount_hits`` for an older cache, or
@@ -186,11 +189,13 @@ def load_or_record(site: str, speed: float, seed: int, duration: float | None, c
         with open(cache, "rb") as fh:
             config, events, clouds, front_seconds, *hits = pickle.load(fh)
         config = type(config).model_validate(config.model_dump(mode="json"))  # fields added since the pickle
+        if config.sim.trajectory != trajectory:
+            raise ValueError(f"cache {cache} holds a {config.sim.trajectory} run, not {trajectory}")
         pipeline = Pipeline(config)
         pipeline._clouds = clouds
         hits = hits[0] if hits and not recount else recount_hits(clouds, events, config.slam.map_voxel, config.slam.map_revisit_s)
         return config, Simulation(config), pipeline, events, front_seconds, hits
-    config, sim, pipeline, recorder, front_seconds = record(site, speed, seed, duration)
+    config, sim, pipeline, recorder, front_seconds = record(site, speed, seed, duration, trajectory)
     hits = [pipeline.map.hits(slots) for slots in pipeline._cloud_slots]
     if cache:
         with open(cache, "wb") as fh:
@@ -465,7 +470,9 @@ def main() -> None:
     parser.add_argument("--sites", default="young,mixed,mature,maple")
     parser.add_argument("--speed", type=float, default=1.0, help="m/s")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--duration", type=float, default=None, help="seconds (default: the whole loop)")
+    parser.add_argument("--duration", type=float, default=None, help="seconds (default: the whole path)")
+    parser.add_argument("--trajectory", choices=("loop", "exhaustive"), default="loop", help="the simulated path "
+                        "(``treeslam simulate --trajectory``); a cache must hold the same")
     parser.add_argument("--json", default="", help="write the rows to this JSON file")
     parser.add_argument("--cache", default="", help="pickle of the front-end recording per site (SITE is replaced), "
                         "written when missing, and of the trunk detections next to it: replays skip the front end "
@@ -494,7 +501,7 @@ def main() -> None:
     for site in args.sites.split(","):
         cache = args.cache.replace("SITE", site) if args.cache else ""
         config, sim, pipeline, events, front_seconds, cloud_hits = load_or_record(site, args.speed, args.seed, args.duration, cache,
-                                                                                  args.recount_hits)
+                                                                                  args.recount_hits, args.trajectory)
         if args.unweighted:
             cloud_hits = None
         frames = [m for k, m in events if k == "frame"]

@@ -98,3 +98,16 @@ def test_pose_doubling_cancels_the_one_sided_fits_and_finds_a_known_shift(graph_
     if shift_m == 0.0:  # the issue's measure on the same passes: the one-sided fits' floor
         raw, _ = graph_eval.fitted_doubling(placed, ground, boxes, truth_xy, config)
         assert np.median(raw) > 2 * np.median(doubling) + 0.001
+
+
+def test_a_cache_of_the_other_trajectory_is_refused(graph_eval, tmp_path):
+    """``--trajectory exhaustive`` with a cache recorded on the loop (or the reverse) must not replay the wrong run."""
+    import pickle
+
+    from sim.run import make_config
+
+    cache = tmp_path / "young.pkl"
+    with open(cache, "wb") as fh:
+        pickle.dump((make_config(site="young", trajectory="loop", duration_s=1.0), [], [], 0.0, []), fh)
+    with pytest.raises(ValueError, match="holds a loop run, not exhaustive"):
+        graph_eval.load_or_record("young", 1.0, 1, 1.0, str(cache), trajectory="exhaustive")
