@@ -126,30 +126,38 @@ def slam_map(site: str, seed: int) -> Path:
     return base
 
 
-def slam_row(site: str, seed: int) -> tuple:
+def map_scores(map_path: Path, base: Path, config=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """The scored trees of a SLAM map of the run folder ``base`` (DBH weighted by the map's hit counts, as ``treeslam map``
+    scores it; ``config`` the treeslam config, default ``load_config()``): each one's DBH error (m), sigma (m), ok flag,
+    and its true DBH (m) (trees >= MIN_DBH_M seen within MAX_DISTANCE_M, matched within GATE_M), and how many trees the
+    map has."""
     from dbh.evaluate import match_trees, min_observation_distance
     from dbh.io import read_map, read_truth_csv
     from slam.trees import trees_on_map
     from treeslam.config import load_config
     from treeslam.tum import read_tum
 
-    base = slam_map(site, seed)
-    cloud = read_map(base / "map" / "map.ply")
-    _, estimates = trees_on_map(cloud.points, load_config(), weights=cloud.weights)  # as `treeslam map` scores it
+    cloud = read_map(map_path)
+    _, estimates = trees_on_map(cloud.points, config or load_config(), weights=cloud.weights)
     truth = read_truth_csv(base / "sim" / "truth" / "trees.csv")
     truth_xy = np.column_stack([truth["x"], truth["y"]])
-    truth_dbh = truth["dbh_m"]
     trajectory = read_tum(base / "sim" / "truth" / "trajectory.tum")[1][:, :3, 3]
     distance = min_observation_distance(truth_xy, trajectory)
     ti, ei = match_trees(np.array([[e.x, e.y] for e in estimates]).reshape(-1, 2), truth_xy, GATE_M)
-    keep = (truth_dbh[ti] >= MIN_DBH_M) & (distance[ti] <= MAX_DISTANCE_M)
+    keep = (truth["dbh_m"][ti] >= MIN_DBH_M) & (distance[ti] <= MAX_DISTANCE_M)
     ti, ei = ti[keep], ei[keep]
     dbh = np.array([estimates[e].dbh_m for e in ei])
     sigma = np.array([estimates[e].dbh_sigma_m for e in ei])
     ok = np.array([estimates[e].status == "ok" for e in ei], bool)
+    return dbh, sigma, ok, truth["dbh_m"][ti], len(estimates)
+
+
+def slam_row(site: str, seed: int) -> tuple:
+    base = slam_map(site, seed)
+    dbh, sigma, ok, truth_dbh, n_trees = map_scores(base / "map" / "map.ply", base)
     split = "calibration" if (site, seed) == CALIBRATION_SLAM else "held out"
-    print(f"  SLAM map {site} seed {seed}: {len(estimates)} trees on the map, {len(ti)} scored", flush=True)
-    return (split, "SLAM (graph)", site, seed, coverage(*scored(dbh, sigma, ok, truth_dbh[ti])))
+    print(f"  SLAM map {site} seed {seed}: {n_trees} trees on the map, {len(dbh)} scored", flush=True)
+    return (split, "SLAM (graph)", site, seed, coverage(*scored(dbh, sigma, ok, truth_dbh)))
 
 
 def main() -> None:

@@ -43,30 +43,15 @@ def icp_map(site: str, seed: int) -> Path:
 
 def split_sigma(map_path: Path, base: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per scored ok tree: DBH error (m), the sigma without the map term, and the map term (m)."""
-    from dbh.evaluate import match_trees, min_observation_distance
-    from dbh.io import read_map, read_truth_csv
-    from slam.trees import trees_on_map
     from treeslam.config import load_config
-    from treeslam.tum import read_tum
 
-    cloud = read_map(map_path)
-    truth = read_truth_csv(base / "sim" / "truth" / "trees.csv")
-    truth_xy = np.column_stack([truth["x"], truth["y"]])
-    distance = min_observation_distance(truth_xy, read_tum(base / "sim" / "truth" / "trajectory.tum")[1][:, :3, 3])
     config = load_config()
     no_map_term = config.model_copy(update={"dbh": config.dbh.model_copy(update={"surface_noise_m": 0.5})})
-    runs = []
-    for cfg in (config, no_map_term):
-        _, estimates = trees_on_map(cloud.points, cfg, weights=cloud.weights)
-        ti, ei = match_trees(np.array([[e.x, e.y] for e in estimates]).reshape(-1, 2), truth_xy, dbh_sigma.GATE_M)
-        keep = (truth["dbh_m"][ti] >= dbh_sigma.MIN_DBH_M) & (distance[ti] <= dbh_sigma.MAX_DISTANCE_M)
-        ti, ei = ti[keep], ei[keep]
-        runs.append((ti, np.array([estimates[e].dbh_m for e in ei]), np.array([estimates[e].dbh_sigma_m for e in ei]),
-                     np.array([estimates[e].status == "ok" for e in ei], bool)))
-    (ti, dbh, sigma, ok), (ti_rest, _, rest, _) = runs
-    if not np.array_equal(ti, ti_rest):
-        raise RuntimeError(f"{map_path}: the map term changed which trees match")
-    error = dbh - truth["dbh_m"][ti]
+    dbh, sigma, ok, truth_dbh, _ = dbh_sigma.map_scores(map_path, base, config)
+    dbh_rest, rest, _, truth_rest, _ = dbh_sigma.map_scores(map_path, base, no_map_term)
+    if not (np.array_equal(truth_dbh, truth_rest) and np.allclose(dbh, dbh_rest, equal_nan=True)):
+        raise RuntimeError(f"{map_path}: the map term changed which trees match or their DBH")
+    error = dbh - truth_dbh
     good = ok & np.isfinite(error) & (np.abs(np.nan_to_num(error, nan=1.0)) <= 0.2)
     map_term = np.sqrt(np.maximum(sigma**2 - rest**2, 0.0))
     return error[good], rest[good], map_term[good]
