@@ -127,6 +127,22 @@ class DbhConfig(StrictModel):
     continuity_filter: bool = True
     """RANSAC draws and scores circles only on vertically continuous points (columns occupied through
     most of the slice), so branches and foliage cannot outvote the stem; off = the paper's plain RANSAC."""
+    tape_correction: bool = False
+    """Add to each ok DBH the excess of a tape over the fitted circle, metres: a tape rides on the bark's ridges, the
+    fit runs through the middle of the relief (dbh.bark: the relief's variance from the angular profile of the radial
+    residuals of two independent halves of the points, pooled over the stems of a call by empirical Bayes, then a
+    Monte Carlo table of the convex hull's perimeter). Stems with a smeared shell or too thin for the sensor's noise
+    get none. Off by default: for rough bark (maple) it removes most of the fit's bias against the tape (simulated
+    maple loop, graph mode: -0.45 -> +0.03 cm), but on smooth-bark stands it reads a SLAM map's residual blur as
+    relief (simulated young loop, graph mode: RMSE 0.35 -> 0.41 cm, docs/dbh-methods.md "Tape correction"). Turn it
+    on for rough-bark stands."""
+    bark_visibility: float = Field(0.125, gt=0.0, le=1.0)
+    """Share of the tape-relevant bark relief variance that the binned residual profile shows beyond the modelled
+    losses (bin width, harmonics removal, the angular blur of range noise, the window), dimensionless. An empirical
+    factor of the sensor and the bark: it also stands for shadowing at grazing incidence and for relief that changes
+    within a few cm of height (seen by a tape at one height, averaged away over the slice). 0.125: the simulated
+    HDL-32 (2 cm range noise), calibrated on the truth-pose loop maps of seed 1 so that rough- and smooth-bark sites
+    share one bias (bench/dbh_tape.py --calibrate); not calibrated for other scanners (1 = the model's losses only)."""
     seed: int = 0
     """Seed of RANSAC sampling and thinning (runs are reproducible)."""
     ground: GroundConfig = GroundConfig()

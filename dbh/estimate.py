@@ -441,7 +441,47 @@ def fit_slices(
         x, y = np.median(at_bh, axis=0)
         results.append(TreeDbh(x=float(x), y=float(y), dbh_m=float(dbh[t]), dbh_sigma_m=float(dbh_sigma[t]), status="ok",
                                axis=(float(ax[0]), float(ax[1]), float(ax[2])), rms_m=float(np.nanmedian(rms[rows_t][sel])), **base))
+    if config.tape_correction:
+        results = _tape_corrected(results, pts, tidx, wts, slices.breast_z, shell.reshape(T, C), ok2, config)
     return results
+
+
+def _tape_corrected(results: list[TreeDbh], pts: np.ndarray, tidx: np.ndarray, wts: np.ndarray | None,
+                    breast_z: np.ndarray, shell: np.ndarray, ok: np.ndarray, config: DbhConfig) -> list[TreeDbh]:
+    """``results`` with every ok DBH raised by the tape's excess over the fitted circle (``dbh.bark``), all trees at once.
+
+    ``extra`` gains ``bark_relief_m`` (the relief's standard deviation seen in the binned residuals, m, 0 when not
+    positive), ``bark_relief_var_m2`` (its unclipped variance, m^2, NaN if not measured), ``bark_relief_noise_m4``
+    (that estimate's variance, m^4), ``shell_m`` (the median
+    sub-slice shell thickness, m) and ``tape_excess_m`` (the added diameter, m).
+    """
+    from dbh.bark import MAX_SHELL_RATIO, RELIEF_WINDOW_SHELLS, bark_relief, shrink_relief, tape_excess
+
+    good = np.array([r.status == "ok" for r in results], bool)
+    if not good.any():
+        return results
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        tree_shell = np.nanmedian(np.where(ok, shell, np.nan), axis=1)
+    radius = np.array([r.dbh_m / 2.0 if g else np.nan for r, g in zip(results, good)])
+    # a smeared or doubled stem (map error) shows structure that is not bark: no correction
+    radius = np.where(np.isfinite(tree_shell) & (tree_shell <= MAX_SHELL_RATIO * config.surface_noise_m), radius, np.nan)
+    centers = np.array([[r.x, r.y, z] for r, z in zip(results, breast_z)], float).reshape(-1, 3)
+    axes = np.array([r.axis for r in results], float).reshape(-1, 3)
+    relief, noise, _ = bark_relief(pts, tidx, centers, axes, radius, RELIEF_WINDOW_SHELLS * tree_shell,
+                                   np.random.default_rng(config.seed), weights=wts)
+    excess = np.nan_to_num(tape_excess(shrink_relief(relief, noise), radius, tree_shell, config.bark_visibility))
+    out = []
+    for t, r in enumerate(results):
+        if not good[t]:
+            out.append(r)
+            continue
+        extra = dict(r.extra, bark_relief_m=float(np.sqrt(max(np.nan_to_num(relief[t]), 0.0))), tape_excess_m=float(excess[t]),
+                     bark_relief_var_m2=float(relief[t]), bark_relief_noise_m4=float(noise[t]), shell_m=float(tree_shell[t]))
+        out.append(replace(r, dbh_m=float(r.dbh_m + excess[t]), extra=extra))
+    return out
 
 
 def _store(fit: CylinderBatch, chunk, diameters, sigmas, rms, axes, centers, ok) -> None:
