@@ -61,6 +61,7 @@ slam:
       confirm_after: 3
       prune_after_keyframes: 10
       merge_distance_m: 0.15
+      radius_consensus: 0.5
       submap_frames: 5
       submap_from_imu: true
       detect_in_level_frame: true

@@ -548,7 +548,15 @@ class GraphBackend:
             ids = lmap.associate(world[:, :2], cov_world, radii, guess[:2, 3], cfg.landmark.sigma_xy_m)
             for i in range(len(detections)):
                 lm = lmap.landmarks[ids[i]] if ids[i] >= 0 else lmap.new_landmark(world[i, :2])
-                obs = Observation(k, points[i], cov_world[i], radii[i], stamp, world[i, 2] - heights[i])
+                point = points[i]
+                if cfg.landmark.radius_consensus > 0 and lm.observations:
+                    # a one-sided arc's centre errs along the line of sight with its radius: move it by a share of the
+                    # radius' difference to the landmark's consensus (the median of its sightings, this one included)
+                    consensus = float(np.median([o.radius for o in lm.observations] + [radii[i]]))
+                    sight = point[:2] / max(float(np.linalg.norm(point[:2])), 1e-6)
+                    point = point.copy()
+                    point[:2] += cfg.landmark.radius_consensus * (consensus - radii[i]) * sight
+                obs = Observation(k, point, cov_world[i], radii[i], stamp, world[i, 2] - heights[i])
                 lm.observations.append(obs)
                 changed.add(lm.landmark_id)
                 if lm.in_graph:

@@ -97,6 +97,15 @@ class LandmarkConfig(StrictModel):
     """A tentative landmark not confirmed within this many keyframes is dropped."""
     merge_distance_m: float = Field(0.15, gt=0)
     """Confirmed landmarks whose axes are closer than this are merged, metres."""
+    radius_consensus: float = Field(0.5, ge=0.0, le=1.0)
+    """Move each sighting's axis point away from the sensor by this share of its radius' shortfall from the
+    landmark's consensus (the median radius of its sightings, this one included; a negative shortfall moves it
+    closer), dimensionless. A circle fitted to the one side a keyframe sees errs in radius and in the range of its
+    centre together (too small a circle sits too close), so the sightings of one stem from two passes disagree by
+    their radius errors; full correction (1) over-corrects the sightings whose radius error is not that one-sided
+    trade-off. 0.5 on the simulated loops (graph mode): young DBH RMSE 0.35 -> 0.32 cm (seed 1), mixed 0.35 -> 0.34,
+    young seed 2 0.38 -> 0.33, maple 0.73 -> 0.71, mature 0.37 -> 0.39, APE within 0.05 cm (docs/slam-graph.md,
+    "Young site: where the DBH excess sits"). 0: the sightings as detected."""
     submap_frames: int = Field(5, ge=1)
     """Frames accumulated into the local cloud that trunks are detected in."""
     submap_from_imu: bool = True

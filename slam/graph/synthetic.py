@@ -38,12 +38,15 @@ class Scenario:
     detection_noise_m: float
     seed: int
 
-    def detector(self, wrong_every: int = 0, wrong_offset_m: float = 1.5, range_bias_m: float = 0.0):
+    def detector(self, wrong_every: int = 0, wrong_offset_m: float = 1.5, range_bias_m: float = 0.0,
+                 radius_noise_m: float = 0.0):
         """A trunk detector that sees the true trunks near the true pose at a frame stamp (with noise).
 
         ``wrong_every > 0`` makes every n-th call add one phantom trunk ``wrong_offset_m`` beside a real one
         (injected wrong associations). ``range_bias_m > 0`` reports every radius that much too small and the
-        axis that much too close along the line of sight, as a circle fitted to the one visible side does.
+        axis that much too close along the line of sight, as a circle fitted to the one visible side does;
+        ``radius_noise_m > 0`` adds a random error of that sigma to each sighting in the same way (radius and range
+        together).
         """
         rng = np.random.default_rng(self.seed + 1)
         calls = {"n": 0}
@@ -55,9 +58,10 @@ class Scenario:
             near = np.flatnonzero(np.linalg.norm(local, axis=1) < self.detection_range_m)
             out = []
             for j in near:
-                xy = local[j] * (1.0 - range_bias_m / np.linalg.norm(local[j])) + rng.normal(0, self.detection_noise_m, 2)
+                short = range_bias_m + (rng.normal(0, radius_noise_m) if radius_noise_m else 0.0)
+                xy = local[j] * (1.0 - short / np.linalg.norm(local[j])) + rng.normal(0, self.detection_noise_m, 2)
                 out.append(TrunkDetection(np.array([xy[0], xy[1], 0.4]),
-                                          float(self.trunks_radius[j] - range_bias_m + rng.normal(0, 0.003)),
+                                          float(self.trunks_radius[j] - short + rng.normal(0, 0.003)),
                                           np.eye(2) * self.detection_noise_m**2, height_above_ground=1.3))
             calls["n"] += 1
             if wrong_every and calls["n"] % wrong_every == 0 and out:
