@@ -66,19 +66,16 @@ def corrected(rows: dict, visibility: float | None) -> np.ndarray:
     return rows["fit"] + np.nan_to_num(tape_excess(relief, rows["fit"] / 2, rows["shell"], visibility))
 
 
-def scored_errors(dbh: np.ndarray, rows: dict) -> np.ndarray:
-    """DBH errors (m) of the scored trees (ok, |error| <= 20 cm)."""
+def scored_errors(dbh: np.ndarray, rows: dict, select: np.ndarray | None = None) -> np.ndarray:
+    """DBH errors (m) of the scored trees (ok, |error| <= 20 cm), optionally of a subset."""
     error = dbh - rows["truth"]
-    return error[rows["ok"] & np.isfinite(error) & (np.abs(np.nan_to_num(error, nan=1.0)) <= MAX_ERROR_M)]
+    good = rows["ok"] & np.isfinite(error) & (np.abs(np.nan_to_num(error, nan=1.0)) <= MAX_ERROR_M)
+    return error[good if select is None else good & select]
 
 
 def stats(dbh: np.ndarray, rows: dict, select: np.ndarray | None = None) -> tuple[int, float, float]:
     """Trees, RMSE (cm) and bias (cm) of the scored trees (ok, |error| <= 20 cm), optionally a subset."""
-    error = dbh - rows["truth"]
-    good = rows["ok"] & np.isfinite(error) & (np.abs(np.nan_to_num(error, nan=1.0)) <= MAX_ERROR_M)
-    if select is not None:
-        good &= select
-    e = error[good]
+    e = scored_errors(dbh, rows, select)
     if len(e) == 0:
         return 0, float("nan"), float("nan")
     return len(e), 100 * float(np.sqrt(np.mean(e**2))), 100 * float(np.mean(e))
@@ -107,7 +104,8 @@ def main() -> None:
     if args.sweep:
         print("| bark_visibility | " + " | ".join(f"{k} {site} {seed}" for site, seed, k in data) + " |")
         for v in args.sweep:
-            print(f"| {v} | " + " | ".join(f"{stats(corrected(r, v), r)[2]:+.2f}/{stats(corrected(r, v), r)[1]:.2f}" for r in data.values()) + " |")
+            cells = [stats(corrected(r, v), r) for r in data.values()]
+            print(f"| {v} | " + " | ".join(f"{bias:+.2f}/{rmse:.2f}" for _, rmse, bias in cells) + " |")
     if args.calibrate:
         grid = np.round(np.arange(0.05, 1.001, 0.025), 3)
         calib = [rows for (site, seed, kind), rows in data.items() if seed == 1 and kind == "loop"]

@@ -39,11 +39,10 @@ def main() -> None:
     parser.add_argument("--graph", default="", help="JSON of slam.graph overrides for the replay")
     parser.add_argument("--sigma-frames", type=float, nargs="+", default=[5.0, 20.0])
     args = parser.parse_args()
-    from dbh.evaluate import evaluate_dbh
     from slam.evaluation import trajectory_errors
     from slam.graph.config import GraphConfig
     from slam.graph.detect import make_dbh_detector
-    from slam.trees import map_trees, trees_on_map
+    from slam.trees import map_trees
 
     cache = args.cache.replace("SITE", args.site)
     config, sim, pipeline, events, _, hits = graph_eval.load_or_record(
@@ -58,17 +57,12 @@ def main() -> None:
     aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
     d_t = aligned[:, :3, 3] - truth[:, :3, 3]
     d_r = Rotation.from_matrix(np.einsum("nij,nkj->nik", aligned[:, :3, :3], truth[:, :3, :3])).as_rotvec()
-    truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
-    truth_dbh = np.array([t.dbh_m for t in sim.forest.trees])
 
     def score(placed: np.ndarray, label: str) -> None:
         points, _, weights = graph_eval.placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), placed)),
                                                       pipeline.extrinsics.T_base_lidar, hits)
         ground, boxes = map_trees(points, config)
-        trees, _ = trees_on_map(points, config, landmarks=[], ground=ground, boxes=boxes, weights=weights)
-        summary = evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
-                               [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth[:, :3, 3],
-                               max_distance_m=config.slam.map_max_range).summary()
+        summary = graph_eval.scored_map(points, config, sim, truth, ground=ground, boxes=boxes, weights=weights).summary()
         print(f"| {label} | {summary['rmse_cm']:.3f} | {summary['bias_cm']:+.3f} | {summary['n_matched']} |", flush=True)
 
     print(f"{args.site}: APE {100 * ape['ape_rmse']:.2f} cm; error rms per axis: translation "

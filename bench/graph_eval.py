@@ -558,18 +558,30 @@ def paired_pass_clouds(detection_clouds, stamps, poses, truth_poses, voxel, T_ba
     return variant, truth
 
 
+def scored_map(points, config, sim, truth_poses, landmarks=(), ground=None, boxes=None, viewpoints=None, weights=None):
+    """The map DBH of ``points`` (``slam.trees.trees_on_map``, as the pipeline's ``finish``) scored against the
+    simulation's truth (``dbh.evaluate.evaluate_dbh``, trees passed within ``map_max_range`` of ``truth_poses``)."""
+    from dbh.evaluate import evaluate_dbh
+    from slam.trees import trees_on_map
+
+    trees, _ = trees_on_map(points, config, landmarks=list(landmarks), ground=ground, boxes=boxes, viewpoints=viewpoints,
+                            weights=weights)
+    return evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
+                        [t.status for t in trees], np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees]),
+                        np.array([t.dbh_m for t in sim.forest.trees]), trajectory_xyz=truth_poses[:, :3, 3],
+                        max_distance_m=config.slam.map_max_range)
+
+
 def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False,
                      cloud_hits=None):
-    from dbh.evaluate import evaluate_dbh
     from slam.evaluation import trajectory_errors
-    from slam.trees import map_trees, trees_on_map
+    from slam.trees import map_trees
 
     truth_poses = sim.base_poses(stamps)
     ape = trajectory_errors(stamps, poses, stamps, truth_poses)
     # compare in the truth frame: move the estimate with the APE alignment
     aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
     truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
-    truth_dbh = np.array([t.dbh_m for t in sim.forest.trees])
     T_base_lidar = pipeline.extrinsics.T_base_lidar
     # the map as the pipeline rebuilds it: its clouds moved by these poses, each point weighted by its voxel's hits
     points, views, *weights = placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar, cloud_hits)
@@ -577,11 +589,7 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     ground, boxes = map_trees(points, config)
 
     def scored(viewpoints, weights=weights):
-        trees, _ = trees_on_map(points, config, landmarks=landmarks, ground=ground, boxes=boxes, viewpoints=viewpoints,
-                                weights=weights)
-        return evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
-                            [t.status for t in trees], truth_xy, truth_dbh, trajectory_xyz=truth_poses[:, :3, 3],
-                            max_distance_m=config.slam.map_max_range)
+        return scored_map(points, config, sim, truth_poses, landmarks, ground, boxes, viewpoints, weights)
 
     evaluation = scored(None)
     passes = pass_clouds_of(detection_clouds, stamps, aligned, config.slam.map_voxel, T_base_lidar)

@@ -112,8 +112,8 @@ def bark_relief(points: np.ndarray, tree_index: np.ndarray, centers: np.ndarray,
             rsum = np.bincount(key, w_pt * res, 2 * T * bins).reshape(T, 2, bins)
             r2sum = np.bincount(key, w_pt * res * res, 2 * T * bins).reshape(T, 2, bins)
             count = np.bincount(key, minlength=2 * T * bins).reshape(T, 2, bins)
-            ok = np.all(count >= RELIEF_MIN_BIN_POINTS, axis=1)
             filled = count >= RELIEF_MIN_BIN_POINTS
+            ok = np.all(filled, axis=1)  # a bin both halves filled
             mean = np.where(filled, rsum / np.maximum(wsum, 1e-300), 0.0)
             # variance of each half's bin mean: the within-bin scatter over the (weighted) count
             scatter = np.where(filled, np.maximum(r2sum / np.maximum(wsum, 1e-300) - mean**2, 0.0), 0.0)
