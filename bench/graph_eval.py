@@ -651,6 +651,8 @@ def main() -> None:
                         "clouds (``recount_hits``, what a cache made before 15 Dec 07:04 UTC gets) even when it holds them")
     parser.add_argument("--slam", default="", help='JSON of front-end (`slam`) config overrides for the recording, '
                         'e.g. {"odom_slip_window": 0}; a cache recorded otherwise is refused')
+    parser.add_argument("--dbh", default="", help='JSON of map-DBH (`dbh`) config overrides for every variant, the '
+                        'truth poses\' too, e.g. {"tape_correction": true} (the trunk detector keeps the recording\'s)')
     parser.add_argument("--variants", default="", help="JSON list of [name, graph-config overrides] replacing the "
                         "ablations, e.g. [[\"+loop closure\", {}]]")
     args = parser.parse_args()
@@ -671,6 +673,10 @@ def main() -> None:
         config, sim, pipeline, events, front_seconds, cloud_hits = load_or_record(site, args.speed, args.seed, args.duration, cache,
                                                                                   args.recount_hits, args.trajectory,
                                                                                   json.loads(args.slam) if args.slam else None)
+        recorded = config
+        if args.dbh:
+            config = config.model_copy(update={"dbh": type(config.dbh).model_validate(merge(config.dbh.model_dump(mode="json"),
+                                                                                             json.loads(args.dbh)))})
         if args.unweighted:
             cloud_hits = None
         frames = [m for k, m in events if k == "frame"]
@@ -679,7 +685,7 @@ def main() -> None:
         duration = stamps[-1] - stamps[0]
         print(f"# {site}: {len(stamps)} scans, {duration:.0f} s, front end {front_seconds:.0f} s ({duration / front_seconds:.2f}x real time)", flush=True)
         results = [("icp (paper)", stamps, front, [], {})]
-        detector = CachedDetector(make_dbh_detector(config), cache.replace(".pkl", "-detections.pkl") if cache else "")
+        detector = CachedDetector(make_dbh_detector(recorded), cache.replace(".pkl", "-detections.pkl") if cache else "")
         for name, overrides in variants:
             graph_config = GraphConfig.model_validate(merge(config.slam.graph.model_dump(), overrides))
             backend, seconds = replay(events, graph_config, pipeline.extrinsics, detector)
