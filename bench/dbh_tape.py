@@ -1,7 +1,7 @@
 """Tape correction (``dbh.tape_correction``): DBH RMSE and bias per site, map and species, off and on.
 
     nice -n 10 .venv/bin/python bench/dbh_tape.py [--seeds 1 2] [--sites young mixed mature maple]
-                                                 [--calibrate] [--table]
+                                                 [--calibrate] [--table] [--timing]
 
 The truth-pose maps of ``bench/dbh_sigma.py`` ("loop": every 5th scan of the 0.5 m/s loop, stems
 seen from several sides; "30 s": the first 30 s at 1 m/s, mostly one side), the default method, the
@@ -10,7 +10,8 @@ hull of the stem mesh's cross-section at 1.3 m / pi). ``--calibrate`` picks ``ba
 minimising the spread (variance) of the four sites' DBH biases on the seed-1 loop maps: the correction
 must remove what differs between rough and smooth bark, not a bias common to all sites (which is not
 the bark's), and site means are not attenuated by the per-stem noise of the relief estimate as a
-per-stem least squares would be; seed 2 and the 30 s maps are held out; ``--table`` regenerates ``dbh.bark.TAPE_EXCESS_TABLE`` (about a minute).
+per-stem least squares would be; seed 2 and the 30 s maps are held out; ``--table`` regenerates ``dbh.bark.TAPE_EXCESS_TABLE`` (about a minute);
+``--timing`` prints ``fit_slices``' time off and on (medians of 3, alternating) on each site's first-seed loop map.
 Species come from the cached site maps (``bench/dbh_data.py``). Reruns take about two minutes.
 """
 
@@ -31,7 +32,7 @@ from dbh_data import CACHE, SITES  # noqa: E402
 from dbh_sigma import MAX_ERROR_M, short_drive_slices  # noqa: E402
 from dbh_table import site_slices  # noqa: E402
 
-from dbh.bark import TABLE_RELATIVE_SD, TABLE_RIDGES, shrink_relief, simulate_tape_excess, tape_excess  # noqa: E402
+from dbh.bark import TABLE_RELATIVE_SD, TABLE_RIDGES, simulate_tape_excess, stand_tape_excess  # noqa: E402
 from dbh.config import DbhConfig  # noqa: E402
 from dbh.estimate import fit_slices  # noqa: E402
 
@@ -62,8 +63,7 @@ def corrected(rows: dict, visibility: float | None) -> np.ndarray:
     """DBH (m) of ``rows`` with the tape correction at ``visibility`` (None: off)."""
     if visibility is None:
         return rows["fit"]
-    relief = shrink_relief(rows["relief"], rows["noise"])
-    return rows["fit"] + np.nan_to_num(tape_excess(relief, rows["fit"] / 2, rows["shell"], visibility))
+    return rows["fit"] + stand_tape_excess(rows["relief"], rows["noise"], rows["fit"] / 2, rows["shell"], visibility, rows["ok"])
 
 
 def scored_errors(dbh: np.ndarray, rows: dict, select: np.ndarray | None = None) -> np.ndarray:
@@ -88,6 +88,7 @@ def main() -> None:
     parser.add_argument("--calibrate", action="store_true")
     parser.add_argument("--table", action="store_true")
     parser.add_argument("--visibility", type=float, default=None, help="bark_visibility to use (default: the config's)")
+    parser.add_argument("--timing", action="store_true", help="time fit_slices off and on per site (first seed's loop map)")
     parser.add_argument("--sweep", type=float, nargs="*", default=None, help="print the bias per map at these bark_visibility")
     args = parser.parse_args()
     started = time.perf_counter()
@@ -97,6 +98,19 @@ def main() -> None:
         for row in table:
             print("    [" + ", ".join(f"{v:.5f}" for v in row) + "],")
         print("])")
+        return
+    if args.timing:
+        for site in args.sites:
+            slices, _ = site_slices(site, DbhConfig(), seed=args.seeds[0])
+            times = {False: [], True: []}
+            for _ in range(3):
+                for on in (False, True):
+                    t0 = time.perf_counter()
+                    fit_slices(slices, DbhConfig(tape_correction=on))
+                    times[on].append(time.perf_counter() - t0)
+            off, on = float(np.median(times[False])), float(np.median(times[True]))
+            print(f"{site}: {len(slices.tree_ids)} trees, {len(slices.points)} points: fit_slices off {off:.2f} s, "
+                  f"on {on:.2f} s (x{on / off:.2f})")
         return
     config = DbhConfig(tape_correction=True)
     data = {(site, seed, kind): tree_rows(site, seed, kind, config) for seed in args.seeds for kind in KINDS for site in args.sites}

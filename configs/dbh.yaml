@@ -28,7 +28,7 @@ dbh:
   max_tilt_deg: 35.0
   max_cylinder_spread: 0.25
   continuity_filter: true
-  tape_correction: false
+  tape_correction: true
   bark_visibility: 0.125
   seed: 0
   ground:

@@ -14,6 +14,7 @@ module measures the relief of each fitted stem from its residuals and predicts t
   phases; the estimate's own variance comes from the halves' within-bin scatter.
 * ``shrink_relief``: empirical Bayes over the stems of one call (the per-stem estimate is noisy
   under a mobile lidar's 2 cm noise; the stand's mean is not).
+* ``stand_capped``: no stem's excess above the stand's upper quartile (bark is a stand's, a one-off structure is not).
 * ``tape_excess``: the tape's DBH minus the fitted circle's for that relief, from a Monte Carlo
   table (``simulate_tape_excess``) of random reliefs on circles, after dividing the measured variance
   by what the bins can show of it (``relief_transfer``, ``truncation_gain``, and the empirical
@@ -53,6 +54,12 @@ MIN_RELIEF_TRANSFER = 0.03
 MAX_SHELL_RATIO = 1.5
 """A stem whose shell is thicker than this many times the sensor's (``surface_noise_m``) is smeared or doubled
 by map error, whose structure is not bark: it gets no tape correction."""
+STAND_EXCESS_QUANTILE = 0.75
+"""No stem's tape excess exceeds this quantile of its stand's (the stems of one call, an uncorrected stem counting 0):
+bark is shared by many stems of a stand, a one-off structure is not (a stem the map's poses blurred, a branch, the
+relief estimate's own noise). On the simulated loops: maple graph-mode map DBH bias -0.45 -> -0.05 cm (RMSE 0.73 -> 0.70),
+where uncapped it gave +0.04 (0.79); young's four blurred stems that took 0.8-1.2 cm each keep none (docs/dbh-methods.md).
+A stand whose rough-barked stems are fewer than a quarter gets no correction."""
 RIDGE_SPACING_M = 0.03
 """Assumed spacing of independent relief values along the circumference (bark plate width), metres."""
 
@@ -162,6 +169,27 @@ def shrink_relief(relief_var: np.ndarray, noise_var: np.ndarray) -> np.ndarray:
     pull = s2[good] / np.maximum(s2[good] + spread, 1e-30)
     out[good] = np.maximum(v[good] - pull * (v[good] - mu), 0.0)
     return out
+
+
+def stand_capped(excess: np.ndarray) -> np.ndarray:
+    """``excess (T,)`` (m, NaN for a stem without a fit) with no value above the stand's ``STAND_EXCESS_QUANTILE``."""
+    excess = np.asarray(excess, float)
+    finite = np.isfinite(excess)
+    if not finite.any():
+        return excess
+    return np.where(finite, np.minimum(excess, np.quantile(excess[finite], STAND_EXCESS_QUANTILE)), excess)
+
+
+def stand_tape_excess(relief_var: np.ndarray, noise_var: np.ndarray, radius: np.ndarray, shell: np.ndarray,
+                      visibility: float, stand: np.ndarray) -> np.ndarray:
+    """Tape DBH minus fitted DBH (T,), metres, of the stems of one stand: ``shrink_relief`` of the measured relief
+    (m^2, its noise m^4), ``tape_excess`` at the fitted ``radius`` (m), ``shell`` (m) and ``visibility``, then
+    ``stand_capped`` over the ``stand`` mask (T,) of stems that count (an ok fit; an uncorrected one counts 0).
+    0 where there is no correction."""
+    excess = np.nan_to_num(tape_excess(shrink_relief(relief_var, noise_var), radius, shell, visibility))
+    stand = np.asarray(stand, bool)
+    excess[stand] = stand_capped(excess[stand])
+    return excess
 
 
 def _harmonic_fit(X: np.ndarray, y: np.ndarray, w: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:

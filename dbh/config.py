@@ -127,15 +127,15 @@ class DbhConfig(StrictModel):
     continuity_filter: bool = True
     """RANSAC draws and scores circles only on vertically continuous points (columns occupied through
     most of the slice), so branches and foliage cannot outvote the stem; off = the paper's plain RANSAC."""
-    tape_correction: bool = False
+    tape_correction: bool = True
     """Add to each ok DBH the excess of a tape over the fitted circle, metres: a tape rides on the bark's ridges, the
     fit runs through the middle of the relief (dbh.bark: the relief's variance from the angular profile of the radial
     residuals of two independent halves of the points, pooled over the stems of a call by empirical Bayes, then a
-    Monte Carlo table of the convex hull's perimeter). Stems with a smeared shell or too thin for the sensor's noise
-    get none. Off by default: for rough bark (maple) it removes most of the fit's bias against the tape (simulated
-    maple loop, graph mode: -0.45 -> +0.03 cm), but on smooth-bark stands it reads a SLAM map's residual blur as
-    relief (simulated young loop, graph mode: RMSE 0.35 -> 0.41 cm, docs/dbh-methods.md "Tape correction"). Turn it
-    on for rough-bark stands."""
+    Monte Carlo table of the convex hull's perimeter, and no stem above the stand's upper quartile). Stems with a
+    smeared shell or too thin for the sensor's noise get none. For rough bark (maple) it removes most of the fit's bias
+    against the tape (simulated maple loop, graph mode: -0.45 -> -0.05 cm, RMSE 0.73 -> 0.70); smooth-bark stands get
+    nothing (young, mixed and mature loops, graph mode: the same DBH to the millimetre; docs/dbh-methods.md "Tape
+    correction"). False: the paper's fit as it is."""
     bark_visibility: float = Field(0.125, gt=0.0, le=1.0)
     """Share of the tape-relevant bark relief variance that the binned residual profile shows beyond the modelled
     losses (bin width, harmonics removal, the angular blur of range noise, the window), dimensionless. An empirical

@@ -455,7 +455,7 @@ def _tape_corrected(results: list[TreeDbh], pts: np.ndarray, tidx: np.ndarray, w
     (that estimate's variance, m^4), ``shell_m`` (the median
     sub-slice shell thickness, m) and ``tape_excess_m`` (the added diameter, m).
     """
-    from dbh.bark import MAX_SHELL_RATIO, RELIEF_WINDOW_SHELLS, bark_relief, shrink_relief, tape_excess
+    from dbh.bark import MAX_SHELL_RATIO, RELIEF_WINDOW_SHELLS, bark_relief, stand_tape_excess
 
     good = np.array([r.status == "ok" for r in results], bool)
     if not good.any():
@@ -472,7 +472,7 @@ def _tape_corrected(results: list[TreeDbh], pts: np.ndarray, tidx: np.ndarray, w
     axes = np.array([r.axis for r in results], float).reshape(-1, 3)
     relief, noise, _ = bark_relief(pts, tidx, centers, axes, radius, RELIEF_WINDOW_SHELLS * tree_shell,
                                    np.random.default_rng(config.seed), weights=wts)
-    excess = np.nan_to_num(tape_excess(shrink_relief(relief, noise), radius, tree_shell, config.bark_visibility))
+    excess = stand_tape_excess(relief, noise, radius, tree_shell, config.bark_visibility, good)
     out = []
     for t, r in enumerate(results):
         if not good[t]:

@@ -126,6 +126,20 @@ def test_shrinkage_pulls_noisy_values_to_the_stand_mean():
     assert shrink_relief(np.array([1e-6]), np.array([1e-12]))[0] == pytest.approx(0.5e-6)
 
 
+def test_a_one_off_excess_is_capped_at_the_stands_upper_quartile():
+    from dbh.bark import STAND_EXCESS_QUANTILE, stand_capped
+
+    # a stand of smooth stems and one that shows 1 cm (a stem the map blurred): it gets what the stand gets, none
+    out = stand_capped(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.01, np.nan]))
+    assert np.isnan(out[-1]) and np.all(out[:-1] == 0.0)
+    # a rough-barked stand keeps its excess; only its top quarter is brought down to the quartile
+    rough = np.linspace(0.002, 0.010, 9)
+    capped = stand_capped(rough)
+    assert STAND_EXCESS_QUANTILE == 0.75
+    assert np.allclose(capped[:7], rough[:7]) and np.allclose(capped[7:], np.quantile(rough, 0.75))
+    assert np.isnan(stand_capped(np.array([np.nan]))[0])
+
+
 def test_excess_is_zero_without_relief_and_grows_with_it():
     r = np.full(4, RADIUS_M)
     ex = tape_excess(np.array([-1e-6, 0.0, 1e-6, 4e-6]), r, np.full(4, 0.015), 1.0)
@@ -135,7 +149,7 @@ def test_excess_is_zero_without_relief_and_grows_with_it():
 
 
 def test_the_key_is_in_the_config():
-    assert DbhConfig().tape_correction is False  # opt-in: it reads a SLAM map's blur as relief on smooth bark
+    assert DbhConfig().tape_correction is True  # on: capped at the stand's upper quartile, smooth stands get none
     assert 0 < DbhConfig().bark_visibility <= 1
     with pytest.raises(ValueError):
         DbhConfig(bark_visibility=0.0)
