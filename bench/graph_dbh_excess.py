@@ -62,5 +62,6 @@ def main() -> None:
         rmse, truth = float(np.sqrt(np.mean(e**2))), float(np.sqrt(np.mean(t**2)))
         print(f"| pooled | | {len(e)} | {rmse:.3f} / {truth:.3f} | {rmse / truth:.2f} | | | |")
 
+
 if __name__ == "__main__":
     main()
