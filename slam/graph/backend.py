@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from slam.frame import Frame, FrameResult
 from slam.graph.batch import BatchResult, FactorLog
 from slam.graph.config import GraphConfig
-from slam.graph.factors import between_pose_factor, landmark_merge_factor, scaled_between_factor, trunk_factor
+from slam.graph.factors import between_pose_factor, landmark_merge_factor, line_of_sight, scaled_between_factor, trunk_factor
 from slam.graph.imu import ImuBuffer, bridge_poses, imu_factor, predict
 from slam.graph.landmarks import Landmark, LandmarkMap, Observation, TrunkDetection, TrunkDetector
 from slam.graph.loop import match_constellation
@@ -553,9 +553,7 @@ class GraphBackend:
                     # a one-sided arc's centre errs along the line of sight with its radius: move it by a share of the
                     # radius' difference to the landmark's consensus (the median of its sightings, this one included)
                     consensus = float(np.median([o.radius for o in lm.observations] + [radii[i]]))
-                    sight = point[:2] / max(float(np.linalg.norm(point[:2])), 1e-6)
-                    point = point.copy()
-                    point[:2] += cfg.landmark.radius_consensus * (consensus - radii[i]) * sight
+                    point = point + cfg.landmark.radius_consensus * (consensus - radii[i]) * line_of_sight(point)
                 obs = Observation(k, point, cov_world[i], radii[i], stamp, world[i, 2] - heights[i])
                 lm.observations.append(obs)
                 changed.add(lm.landmark_id)
