@@ -179,6 +179,21 @@ def recount_hits(clouds, events, voxel: float, revisit_s: float) -> list:
             for stamp, cloud in clouds]
 
 
+def known_fields(model, data: dict) -> dict:
+    """``data`` without the keys (at any depth) that the pydantic ``model`` does not declare, with a note of them."""
+    from pydantic import BaseModel
+
+    out = {}
+    for key, value in data.items():
+        field = model.model_fields.get(key)
+        if field is None:
+            print(f"# recording: dropped the config key {model.__name__}.{key} (not in this code)", flush=True)
+            continue
+        kind = field.annotation
+        out[key] = known_fields(kind, value) if isinstance(kind, type) and issubclass(kind, BaseModel) and isinstance(value, dict) else value
+    return out
+
+
 def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = "", recount: bool = False,
                    trajectory: str = "loop", slam_overrides: dict | None = None):
     """``record`` once, or load its result from the pickle ``cache`` (written when missing; a cache of the other
@@ -194,7 +209,8 @@ def load_or_record(site: str, speed: float, seed: int, duration: float | None, c
     if cache and os.path.exists(cache):
         with open(cache, "rb") as fh:
             config, events, clouds, front_seconds, *hits = pickle.load(fh)
-        config = type(config).model_validate(config.model_dump(mode="json"))  # fields added since the pickle
+        # fields added since the pickle; keys of a branch's config that this code does not know are dropped
+        config = type(config).model_validate(known_fields(type(config), config.model_dump(mode="json")))
         if config.sim.trajectory != trajectory:
             raise ValueError(f"cache {cache} holds a {config.sim.trajectory} run, not {trajectory}")
         recorded = config.slam.model_dump(mode="json")
