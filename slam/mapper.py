@@ -41,9 +41,12 @@ def write_trees_csv(path: str | Path, result: MapResult) -> None:
 
 
 def write_outputs(result: MapResult, out: str | Path, config, extra: dict | None = None) -> None:
-    """Write trajectory.tum, map.ply, trees.csv, config.yaml and summary.json into ``out`` (which exists)."""
+    """Write trajectory.tum, map.ply, trees.csv, config.yaml and summary.json into ``out`` (which exists), and
+    map_trajectory.tum when the map was built from other poses than the trajectory (graph mode's stem alignment)."""
     out = Path(out)
     write_tum(out / "trajectory.tum", result.stamps, result.poses)
+    if result.map_poses is not None:
+        write_tum(out / "map_trajectory.tum", result.stamps, result.map_poses)
     write_map_ply(out / "map.ply", result.map_points, result.map_hits)
     write_trees_csv(out / "trees.csv", result)
     dump_config(config, out)

@@ -66,6 +66,11 @@ class MapResult:
     complete: bool = True
     tree_estimates: list = field(default_factory=list)
     """The DBH library's full per-tree results (``dbh.estimate.TreeDbh``), what ``trees.csv`` holds."""
+    map_poses: np.ndarray | None = None
+    """The poses (N,4,4) the map was rebuilt from when they are not ``poses``: graph mode's poses refined on the
+    map's stems (``slam.graph.stem_alignment``). ``poses`` stay the graph's estimate of the vehicle's motion; the
+    refinement also absorbs the clouds' own small errors (deskew), so it is a map placement, not a better
+    trajectory (young loop: APE 0.38-0.50 -> 0.40-0.48 cm)."""
     map_hits: np.ndarray | None = None
     """Per map point (M,) unsigned ints, the points of its 2 cm voxel's pass it stands for (what the DBH fit weights by),
     or None when unknown (a run resumed from a checkpoint older than ``PipelineState.cloud_hits``)."""
@@ -434,6 +439,24 @@ class Pipeline:
                 on_progress(i + 1, len(self._clouds))
         return np.concatenate(moved) if moved else np.zeros((0, 3), np.float32)
 
+    def _align_on_stems(self, by_stamp: dict, estimates: list) -> tuple[dict | None, dict]:
+        """The back end's poses refined on the map's stems (``slam.stem_alignment``, graph mode), or None and why
+        not, with the figures for the stats (``stem_alignment_*``)."""
+        from slam.stem_alignment import align_on_stems, stems_from_estimates
+
+        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+            return None, {"stem_alignment_skipped": "no hit counts (resumed from an older checkpoint)"}
+        started = time.perf_counter()
+        hits = [self.map.hits(slots) for slots in self._cloud_slots]
+        stems = stems_from_estimates(estimates, self.config.dbh.breast_height_m)
+        result = align_on_stems(self._clouds, by_stamp, stems, hits, self.extrinsics.T_base_lidar[:3, 3])
+        figures = {f"stem_alignment_{k}": v for k, v in result.stats.items()}
+        figures["stem_alignment_s"] = round(time.perf_counter() - started, 3)
+        if not result.stats["applied"]:
+            figures["stem_alignment_skipped"] = f"fewer than 3 stems with enough points ({len(stems)} fitted)"
+            return None, figures
+        return result.poses_by_stamp, figures
+
     def finish(self, on_progress: ProgressCallback | None = None, complete: bool = True, estimate_trees: bool = True) -> MapResult:
         """Final trajectory, map (rebuilt from the final poses) and the DBH library's trees on it."""
         from slam.trees import trees_on_map
@@ -446,10 +469,21 @@ class Pipeline:
         map_hits = self.map_hits(by_stamp)
         trees: list[TreeRecord] = []
         estimates: list = []
+        alignment: dict = {}
+        map_poses = None
         if estimate_trees and len(map_points):
             trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees(), weights=map_hits)
+            if self._keep_clouds and self.config.slam.graph.stem_alignment:
+                refined, alignment = self._align_on_stems(by_stamp, estimates)
+                if refined is not None:
+                    map_poses = np.stack([refined[float(s)] for s in stamps])
+                    map_points = self.map_points(refined, on_progress)
+                    map_hits = self.map_hits(refined)
+                    trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees(), weights=map_hits)
         self._trees = trees
         stats = self.stats()
         stats["map_points"] = int(len(map_points))
         stats["trees"] = len(trees)
-        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete, estimates, map_hits)
+        stats.update(alignment)
+        return MapResult(stamps, poses, np.asarray(map_points, np.float32), trees, stats, complete, estimates, map_poses,
+                         map_hits)

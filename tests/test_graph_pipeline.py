@@ -44,3 +44,51 @@ def test_real_pipeline_confirms_trunk_landmarks_on_the_true_stems(mature_drive):
     # landmark radii come from per-keyframe fits, not the final map: a few centimetres is their honest accuracy
     assert np.median(np.abs(error)) < 0.03
     assert all(trees[j].n_observations >= 3 for j in estimate_index)
+
+
+def _map_dbh_rmse_m(result, simulation) -> tuple[float, int]:
+    """RMSE (m) and count of the finished map's ok trees matched to the true stems within 10 cm."""
+    trees = [t for t in result.trees if t.status == "ok" and np.isfinite(t.dbh_m)]
+    truth = simulation.forest.trees
+    truth_index, index = match_trees(np.array([[t.x, t.y] for t in trees]), np.array([[t.x_bh, t.y_bh] for t in truth]), gate_m=0.1)
+    error = np.array([trees[j].dbh_m for j in index]) - np.array([truth[i].dbh_m for i in truth_index])
+    return float(np.sqrt(np.mean(error**2))), len(index)
+
+
+def test_finish_refines_the_poses_on_the_map_stems(mature_drive):
+    """``Pipeline.finish`` refines the graph's poses on the map's stems (``slam.graph.stem_alignment``): it runs,
+    moves the poses by millimetres, not centimetres, and the map DBH is no worse than without it."""
+    simulation, pipeline = mature_drive
+    graph = pipeline.config.slam.graph
+    original = pipeline.config
+    try:
+        pipeline.config = original.model_copy(update={"slam": original.slam.model_copy(update={"graph": graph.model_copy(update={"stem_alignment": False})})})
+        plain = pipeline.finish()
+    finally:
+        pipeline.config = original
+    refined = pipeline.finish()
+    assert "stem_alignment_applied" not in plain.stats
+    assert refined.stats["stem_alignment_applied"] and refined.stats["stem_alignment_stems"] >= 8, refined.stats
+    assert plain.map_poses is None
+    np.testing.assert_array_equal(refined.poses, plain.poses)  # the trajectory stays the graph's
+    shift = np.linalg.norm(refined.map_poses[:, :3, 3] - plain.poses[:, :3, 3], axis=1)
+    assert 0.0 < np.max(shift) < 0.02
+    rmse_plain, n_plain = _map_dbh_rmse_m(plain, simulation)
+    rmse_refined, n_refined = _map_dbh_rmse_m(refined, simulation)
+    assert n_refined >= n_plain - 1
+    assert rmse_refined < rmse_plain + 0.001, (rmse_plain, rmse_refined)
+
+
+def test_finish_without_hit_counts_skips_the_stem_alignment_and_says_why(mature_drive):
+    """A run resumed from a checkpoint that kept no hit counts: no alignment (its points would sit outside the
+    stems), the map from the graph's poses, and the reason in the stats."""
+    _, pipeline = mature_drive
+    slots = pipeline._cloud_slots
+    try:
+        pipeline._cloud_slots = None
+        result = pipeline.finish()
+    finally:
+        pipeline._cloud_slots = slots
+    assert result.map_poses is None
+    assert "no hit counts" in result.stats["stem_alignment_skipped"]
+    assert len(result.trees) > 0

@@ -1,0 +1,145 @@
+"""The graph's poses refined on the map's stems (``slam.stem_alignment``): map DBH and APE before and after.
+
+Replays a ``bench/graph_eval.py`` recording (``--cache``) through the back end (``--graph`` overrides), refines its
+poses with ``align_on_stems`` (each ``--align`` JSON, keyword arguments), and scores the map DBH of each against the
+truth-pose map's on the trees both score (``graph_dbh_excess``'s rule): RMSE, ratio, APE.
+
+    .venv/bin/python bench/stem_alignment_eval.py --site young --cache /tmp/s9/w20/SITE.pkl \
+        --slam '{"odom_slip_window": 20}' --dbh '{"tape_correction": true}' --align '{}' '{"knot_s": 0.5}' --json A.json
+    .venv/bin/python bench/stem_alignment_eval.py --pool A.json B.json ...   # per file and pooled, every variant
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+import graph_eval
+
+FAILURE_CM = 20.0
+
+
+def per_tree_errors(points, weights, config, sim, truth_poses, ground, boxes):
+    """Map DBH errors (cm) by truth index, and the summary, of one map."""
+    evaluation = graph_eval.scored_map(points, config, sim, truth_poses, (), ground, boxes, None, weights)
+    pairs = evaluation.pairs
+    errors = {int(t): 100 * float(e) for t, e in zip(pairs["truth_index"], pairs["error_m"])}
+    return errors, evaluation.summary()
+
+
+def common_errors(errors: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The errors (cm) of one map and of the truth-pose map on the trees both score (failures left out)."""
+    common = [k for k in errors if k in truth and np.isfinite(errors[k]) and np.isfinite(truth[k])
+              and max(abs(errors[k]), abs(truth[k])) <= FAILURE_CM]
+    return np.array([errors[k] for k in common]), np.array([truth[k] for k in common])
+
+
+def pool(paths: list[str]) -> None:
+    """Per file and pooled over the files: each variant's RMSE and ratio to the truth-pose map on common trees."""
+    pooled: dict[str, list] = {}
+    print("| file | variant | trees | RMSE / truth-pose map (cm) | ratio | APE (cm) | bias (cm) |")
+    print("|---|---|---|---|---|---|---|")
+    for path in paths:
+        data = json.load(open(path))
+        truth = data["rows"][0]["errors"]
+        for row in data["rows"][1:]:
+            e, t = common_errors(row["errors"], truth)
+            pooled.setdefault(row["variant"], []).append((e, t))
+            print(f"| {path} | {row['variant']} | {len(e)} | {np.sqrt(np.mean(e**2)):.3f} / {np.sqrt(np.mean(t**2)):.3f} | "
+                  f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | {row['ape_rmse_cm']} | {row['bias_cm']} |")
+    for variant, parts in pooled.items():
+        e, t = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        print(f"| pooled ({len(parts)} files) | {variant} | {len(e)} | {np.sqrt(np.mean(e**2)):.3f} / {np.sqrt(np.mean(t**2)):.3f} | "
+              f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | | |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pool", nargs="+", default=None, help="only summarise these --json files, per file and pooled")
+    parser.add_argument("--site", default="young")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--trajectory", choices=("loop", "exhaustive"), default="loop")
+    parser.add_argument("--duration", type=float, default=None)
+    parser.add_argument("--cache", default="")
+    parser.add_argument("--slam", default="")
+    parser.add_argument("--dbh", default="")
+    parser.add_argument("--graph", default="", help="JSON of slam.graph overrides for the replay")
+    parser.add_argument("--align", nargs="*", default=["{}"], help="JSON keyword arguments of align_on_stems, one per variant")
+    parser.add_argument("--from-truth", action="store_true", help="also refine the true poses (the method's own bias)")
+    parser.add_argument("--json", default="")
+    args = parser.parse_args()
+    if args.pool:
+        pool(args.pool)
+        return
+    if not args.cache:
+        parser.error("--cache is required (or --pool)")
+    from slam.evaluation import trajectory_errors
+    from slam.graph.config import GraphConfig
+    from slam.graph.detect import make_dbh_detector
+    from slam.stem_alignment import align_on_stems, stems_from_estimates
+    from slam.trees import map_trees, trees_on_map
+
+    cache = args.cache.replace("SITE", args.site)
+    config, sim, pipeline, events, _, hits = graph_eval.load_or_record(
+        args.site, 1.0, args.seed, args.duration, cache, trajectory=args.trajectory,
+        slam_overrides=json.loads(args.slam) if args.slam else None)
+    recorded = config
+    if args.dbh:
+        config = config.model_copy(update={"dbh": type(config.dbh).model_validate(
+            graph_eval.merge(config.dbh.model_dump(mode="json"), json.loads(args.dbh)))})
+    graph_config = GraphConfig.model_validate(graph_eval.merge(config.slam.graph.model_dump(), json.loads(args.graph) if args.graph else {}))
+    detector = graph_eval.CachedDetector(make_dbh_detector(recorded), cache.replace(".pkl", "-detections.pkl"))
+    backend, seconds = graph_eval.replay(events, graph_config, pipeline.extrinsics, detector)
+    detector.save()
+    stamps, poses = backend.trajectory()
+    truth_poses = sim.base_poses(stamps)
+    T_base_lidar = pipeline.extrinsics.T_base_lidar
+    by_stamp = {float(s): p for s, p in zip(stamps, poses)}
+    points, _, weights = graph_eval.placed_clouds(pipeline._clouds, by_stamp, T_base_lidar, hits)
+    _, estimates = trees_on_map(points, config, weights=weights)
+    stems = stems_from_estimates(estimates, config.dbh.breast_height_m)
+    print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s, {len(stems)} stems", flush=True)
+
+    def score(name, pose_array, extra=None):
+        ape = trajectory_errors(stamps, pose_array, stamps, truth_poses)
+        aligned = np.einsum("ij,njk->nik", ape["alignment"], pose_array)
+        pts, _, w = graph_eval.placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar, hits)
+        ground, boxes = map_trees(pts, config)
+        errors, summary = per_tree_errors(pts, w, config, sim, truth_poses, ground, boxes)
+        return {"variant": name, "ape_rmse_cm": round(100 * ape["ape_rmse"], 3), **{k: summary[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")},
+                **(extra or {}), "errors": errors}
+
+    rows = [score("truth poses", truth_poses), score("graph", poses)]
+    for spec in args.align:
+        kwargs = json.loads(spec)
+        started = time.perf_counter()
+        result = align_on_stems(pipeline._clouds, by_stamp, stems, hits, T_base_lidar[:3, 3], **kwargs)
+        align_s = time.perf_counter() - started
+        refined = np.stack([result.poses_by_stamp[float(s)] for s in stamps])
+        rows.append(score(f"aligned {spec}", refined, {"align_s": round(align_s, 1), **result.stats}))
+        if args.from_truth:
+            truth_by_stamp = {float(s): p for s, p in zip(stamps, truth_poses)}
+            truth_points, _, truth_weights = graph_eval.placed_clouds(pipeline._clouds, truth_by_stamp, T_base_lidar, hits)
+            _, truth_estimates = trees_on_map(truth_points, config, weights=truth_weights)
+            result = align_on_stems(pipeline._clouds, truth_by_stamp, stems_from_estimates(truth_estimates, config.dbh.breast_height_m),
+                                    hits, T_base_lidar[:3, 3], **kwargs)
+            refined = np.stack([result.poses_by_stamp[float(s)] for s in stamps])
+            rows.append(score(f"truth aligned {spec}", refined, result.stats))
+    truth = rows[0]["errors"]
+    for row in rows:
+        e, t = common_errors(row["errors"], truth)
+        row["common_trees"] = len(e)
+        row["common_rmse_cm"] = round(float(np.sqrt(np.mean(e**2))), 4)
+        row["common_truth_rmse_cm"] = round(float(np.sqrt(np.mean(t**2))), 4)
+        row["ratio"] = round(row["common_rmse_cm"] / row["common_truth_rmse_cm"], 3)
+        print(json.dumps({k: v for k, v in row.items() if k != "errors"}), flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"site": args.site, "seed": args.seed, "rows": rows}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
