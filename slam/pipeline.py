@@ -70,7 +70,7 @@ class MapResult:
     """The poses (N,4,4) the map was rebuilt from when they are not ``poses``: graph mode's poses refined on the
     map's stems (``slam.graph.stem_alignment``). ``poses`` stay the graph's estimate of the vehicle's motion; the
     refinement also absorbs the clouds' own small errors (deskew), so it is a map placement, not a better
-    trajectory (young loop: APE 0.38-0.50 -> 0.40-0.48 cm)."""
+    trajectory (its APE is lower on the simulated loops, higher on the exhaustive runs: mature 0.38 -> 0.58 cm)."""
     map_hits: np.ndarray | None = None
     """Per map point (M,) unsigned ints, the points of its 2 cm voxel's pass it stands for (what the DBH fit weights by),
     or None when unknown (a run resumed from a checkpoint older than ``PipelineState.cloud_hits``)."""

@@ -26,6 +26,11 @@ GATE_M = 0.04
 #: Only points whose ray meets the stem's surface within this angle of its normal, degrees: near grazing incidence
 #: the range at which a ray meets a circle moves fast with the circle, and the detector's edges are the least sure.
 MAX_INCIDENCE_DEG = 35.0
+#: Only points at least this far from their lidar (horizontally), metres. Nearer, the map's points read a stem's
+#: surface nearer than it is (young loop, true poses, hit-weighted: -1.7 mm within 3 m, -0.2 at 3-6 m, +0.5-0.7 mm
+#: beyond 6 m), and a fit that trusts them pushes the near views outward: every stem came out fatter (DBH bias
+#: +0.15-0.30 cm; the young and mature exhaustive runs 0.33 -> 0.44 and 0.35 -> 0.45 cm).
+MIN_RANGE_M = 4.0
 #: The unit of a point's residual, metres: about the lidar's range noise (the priors' sigmas are set against it).
 POINT_SIGMA_M = 0.01
 #: At most this many points per stem (a seeded random subset), to bound the problem.
@@ -245,15 +250,17 @@ def gather_stem_points(clouds, poses_by_stamp: dict, stems: StemModel, hits=None
 
 
 def select_stem_points(points: StemPoints, stems: StemModel, max_range_error_m: float = GATE_M,
-                       max_points_per_stem: int = MAX_POINTS_PER_STEM, seed: int = 0) -> StemPoints:
+                       max_points_per_stem: int = MAX_POINTS_PER_STEM, seed: int = 0, min_range_m: float = MIN_RANGE_M) -> StemPoints:
     """The points of ``gather_stem_points`` that the fit uses, chosen by each ray's own geometry, not by where its
     noisy return fell: the ray passes the (leaning) axis within r sin(``MAX_INCIDENCE_DEG``), and its range is within
     ``max_range_error_m`` of the range at which it meets the circle (a window symmetric about the true range, so the
-    range noise is cut evenly on both sides); at most ``max_points_per_stem`` per stem (a seeded random subset)."""
+    range noise is cut evenly on both sides), from at least ``min_range_m`` away; at most ``max_points_per_stem``
+    per stem (a seeded random subset)."""
     stem = points.stem
     centre = stems.center_xy[stem] + stems.lean[stem] * (points.z - stems.breast_z[stem])[:, None]
     range_error, across, radius = ray_range_error(points.xy, points.origins[:, 2:], centre, stems.radius[stem])
-    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(MAX_INCIDENCE_DEG))) & (np.abs(range_error) < max_range_error_m))
+    near = np.linalg.norm(points.xy - points.origins[:, 2:], axis=1) >= min_range_m
+    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(MAX_INCIDENCE_DEG))) & (np.abs(range_error) < max_range_error_m) & near)
     rank = np.random.default_rng(seed).random(len(keep))
     order = keep[np.lexsort((rank, stem[keep]))]
     starts = np.searchsorted(stem[order], np.arange(len(stems)))
@@ -298,7 +305,7 @@ def levenberg_marquardt(residuals, jacobian, x0: np.ndarray, max_evaluations: in
 def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, lidar_in_base=(0.0, 0.0, 0.0), knot_s: float = 1.0,
                    knot_sigmas=(0.02, 0.02, 0.002), step_sigmas=(0.002, 0.002, 0.0005), radius_sigma_m: float = 0.003,
                    min_points: int = 50, max_points_per_stem: int = MAX_POINTS_PER_STEM,
-                   rounds: int = ROUNDS, max_evaluations: int = 30) -> AlignmentResult:
+                   rounds: int = ROUNDS, max_evaluations: int = 30, min_range_m: float = MIN_RANGE_M) -> AlignmentResult:
     """Refine ``poses_by_stamp`` (stamp s -> world-from-base 4x4) so that the map's stem points fit one cylinder
     per stem. ``knot_sigmas`` bound each knot's correction (x, y in m, yaw in rad), ``step_sigmas`` the change
     between neighbouring knots. Stems with fewer than ``min_points`` points are left out. Returns the poses
@@ -315,7 +322,7 @@ def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, li
     active = np.ones(len(stems), bool)
     knots = np.zeros((n_knots, 3))
     for round_index in range(rounds):
-        chosen = select_stem_points(candidates, current, max_points_per_stem=max_points_per_stem)
+        chosen = select_stem_points(candidates, current, max_points_per_stem=max_points_per_stem, min_range_m=min_range_m)
         active &= np.bincount(chosen.stem, minlength=len(stems)) >= min_points
         if active.sum() < 3:
             return AlignmentResult(dict(poses_by_stamp), stems, stats)

@@ -240,11 +240,13 @@ class GraphConfig(StrictModel):
     """Sigma of the weak link used when no sensor constrains a keyframe step, metres (and radians)."""
     stem_alignment: bool = True
     """At the end of a run, refine the optimised poses on the map's own stems before the map DBH
-    (``slam.stem_alignment``): every map point at breast height measures its scan's placement against one cylinder per
+    (``slam.stem_alignment``): every map point at breast height measures its scan's placement against one circle per
     stem, and a smooth planar correction of the trajectory (x, y, yaw, knots 1 s apart) is fitted with the stems. The
     graph leaves a few millimetres of relative error between the scans that see a stem, which blurs thin stems (young
-    loop, seed 1: DBH RMSE 0.316 -> 0.287 cm, 1.19 -> 0.98 times its truth-pose map on the trees both score). Needs
-    the map's hit counts; skipped (``stem_alignment_skipped`` in the stats) without them or with fewer than 3 stems."""
+    loop, four seeds, on the trees both maps score: 1.19 -> 0.98 times the truth-pose map's DBH RMSE; mature loop
+    0.39 -> 0.31 cm; ``docs/slam-graph.md``). The map is built from the refined poses (``map_trajectory.tum``); the
+    trajectory stays the graph's. Needs the map's hit counts; skipped (``stem_alignment_skipped`` in the stats)
+    without them or with fewer than 3 stems."""
     robust_kernel: Literal["huber", "cauchy"] = "cauchy"
     """Robust kernel of landmark and loop factors."""
     robust_width: float = Field(2.0, gt=0)
