@@ -409,13 +409,19 @@ class Pipeline:
         checkpoint that kept no hits)."""
         if not self._keep_clouds:
             return self.map.hits()
-        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+        per_cloud = self._cloud_hits()
+        if per_cloud is None:
             return None
         if poses_by_stamp is None:
             poses_by_stamp = {float(s): True for s in self.backend.trajectory()[0]}
-        hits = [self.map.hits(slots) for (stamp, _), slots in zip(self._clouds, self._cloud_slots)
-                if poses_by_stamp.get(stamp) is not None]
+        hits = [h for (stamp, _), h in zip(self._clouds, per_cloud) if poses_by_stamp.get(stamp) is not None]
         return np.concatenate(hits) if hits else np.zeros(0, np.uint16)
+
+    def _cloud_hits(self) -> list[np.ndarray] | None:
+        """Graph mode: each kept cloud's points' hit counts, or None when unknown (restored without them)."""
+        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+            return None
+        return [self.map.hits(slots) for slots in self._cloud_slots]
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode
@@ -444,16 +450,16 @@ class Pipeline:
         not, with the figures for the stats (``stem_alignment_*``)."""
         from slam.stem_alignment import align_on_stems, stems_from_estimates
 
-        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+        hits = self._cloud_hits()
+        if hits is None:
             return None, {"stem_alignment_skipped": "no hit counts (resumed from an older checkpoint)"}
         started = time.perf_counter()
-        hits = [self.map.hits(slots) for slots in self._cloud_slots]
         stems = stems_from_estimates(estimates, self.config.dbh.breast_height_m)
         result = align_on_stems(self._clouds, by_stamp, stems, hits, self.extrinsics.T_base_lidar[:3, 3])
         figures = {f"stem_alignment_{k}": v for k, v in result.stats.items()}
         figures["stem_alignment_s"] = round(time.perf_counter() - started, 3)
         if not result.stats["applied"]:
-            figures["stem_alignment_skipped"] = f"fewer than 3 stems with enough points ({len(stems)} fitted)"
+            figures["stem_alignment_skipped"] = f"fewer than 3 stems with enough points (of {len(stems)} ok trees)"
             return None, figures
         return result.poses_by_stamp, figures
 
@@ -477,8 +483,7 @@ class Pipeline:
                 refined, alignment = self._align_on_stems(by_stamp, estimates)
                 if refined is not None:
                     map_poses = np.stack([refined[float(s)] for s in stamps])
-                    map_points = self.map_points(refined, on_progress)
-                    map_hits = self.map_hits(refined)
+                    map_points = self.map_points(refined, on_progress)  # the same clouds: map_hits stays
                     trees, estimates = trees_on_map(map_points, self.config, landmarks=self.backend.trees(), weights=map_hits)
         self._trees = trees
         stats = self.stats()

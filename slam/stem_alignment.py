@@ -307,9 +307,11 @@ def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, li
                    min_points: int = 50, max_points_per_stem: int = MAX_POINTS_PER_STEM,
                    rounds: int = ROUNDS, max_evaluations: int = 30, min_range_m: float = MIN_RANGE_M) -> AlignmentResult:
     """Refine ``poses_by_stamp`` (stamp s -> world-from-base 4x4) so that the map's stem points fit one cylinder
-    per stem. ``knot_sigmas`` bound each knot's correction (x, y in m, yaw in rad), ``step_sigmas`` the change
-    between neighbouring knots. Stems with fewer than ``min_points`` points are left out. Returns the poses
-    unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
+    per stem. ``clouds`` and ``hits`` as ``gather_stem_points`` takes them, ``stems`` the first map DBH's
+    (``stems_from_estimates``), ``lidar_in_base`` the lidar's position in the base frame (m). ``knot_sigmas``
+    bound each knot's correction (x, y in m, yaw in rad), ``step_sigmas`` the change between neighbouring knots,
+    ``radius_sigma_m`` a stem's radius around its first estimate. Stems with fewer than ``min_points`` points are
+    left out. Returns the poses unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
     stamps_all = np.array(sorted(float(s) for s in poses_by_stamp))
     stats = {"applied": False, "stems": 0, "points": 0}
     if len(stems) == 0 or len(stamps_all) < 2:
@@ -360,6 +362,5 @@ def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, li
     poses[:, :3, :3] = yaw @ poses[:, :3, :3]
     poses[:, :2, 3] += correction[:, :2]
     stats["applied"] = True
-    keep = active.copy()
-    result_stems = StemModel(current.center_xy[keep], current.breast_z[keep], current.lean[keep], current.radius[keep])
+    result_stems = StemModel(current.center_xy[active], current.breast_z[active], current.lean[active], current.radius[active])
     return AlignmentResult(dict(zip(stamps_all.tolist(), poses)), result_stems, stats)
