@@ -21,14 +21,19 @@ FAILURE_CM = 20.0
 """An error larger than this (cm) is a failure, left out (``dbh.evaluate``'s rule)."""
 
 
+def common_trees(errors: dict, truth_errors: dict) -> list:
+    """The trees (keys) that both maps score: a finite error (cm) on each, neither a failure (``FAILURE_CM``)."""
+    return [k for k in errors if k in truth_errors and np.isfinite(errors[k]) and np.isfinite(truth_errors[k])
+            and max(abs(errors[k]), abs(truth_errors[k])) <= FAILURE_CM]
+
+
 def excess_by_pass(rows: list[dict], variant: str) -> dict:
     """The comparison above for one site's rows (a variant and ``truth poses``)."""
     by_name = {r["variant"]: r for r in rows}
     if variant not in by_name or "truth poses" not in by_name:
         raise SystemExit(f"the rows need the variants {variant!r} and 'truth poses' (have {sorted(by_name)})")
     est, ref = by_name[variant]["per_tree"], by_name["truth poses"]["per_tree"]
-    common = sorted((k for k in set(est) & set(ref) if max(abs(est[k]["error_cm"]), abs(ref[k]["error_cm"])) <= FAILURE_CM),
-                    key=int)
+    common = sorted(common_trees({k: v["error_cm"] for k, v in est.items()}, {k: v["error_cm"] for k, v in ref.items()}), key=int)
     e = np.array([est[k]["error_cm"] for k in common])
     t = np.array([ref[k]["error_cm"] for k in common])
     both = np.array([est[k].get("doubling_shift_cm") is not None for k in common])

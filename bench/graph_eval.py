@@ -194,6 +194,14 @@ def known_fields(model, data: dict) -> dict:
     return out
 
 
+def with_dbh_overrides(config, overrides: str):
+    """``config`` with its ``dbh`` section merged with the JSON ``overrides`` (empty: unchanged)."""
+    if not overrides:
+        return config
+    dbh = type(config.dbh).model_validate(merge(config.dbh.model_dump(mode="json"), json.loads(overrides)))
+    return config.model_copy(update={"dbh": dbh})
+
+
 def load_or_record(site: str, speed: float, seed: int, duration: float | None, cache: str = "", recount: bool = False,
                    trajectory: str = "loop", slam_overrides: dict | None = None):
     """``record`` once, or load its result from the pickle ``cache`` (written when missing; a cache of the other
@@ -588,21 +596,28 @@ def scored_map(points, config, sim, truth_poses, landmarks=(), ground=None, boxe
                         max_distance_m=config.slam.map_max_range)
 
 
-def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False,
-                     cloud_hits=None):
+def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None):
+    """A variant's map as the pipeline rebuilds it, in the truth frame: the true poses, the APE (evo, SE(3)), the
+    poses moved by its alignment, the pipeline's clouds placed by those (points, viewpoints, hit weights or None)
+    and the map's ground and trunk boxes (``slam.trees.map_trees``)."""
     from slam.evaluation import trajectory_errors
     from slam.trees import map_trees
 
     truth_poses = sim.base_poses(stamps)
     ape = trajectory_errors(stamps, poses, stamps, truth_poses)
-    # compare in the truth frame: move the estimate with the APE alignment
     aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
+    points, views, *weights = placed_clouds(pipeline._clouds, dict(zip(np.asarray(stamps).tolist(), aligned)),
+                                            pipeline.extrinsics.T_base_lidar, cloud_hits)
+    ground, boxes = map_trees(points, config)
+    return truth_poses, ape, aligned, points, views, weights[0] if weights else None, ground, boxes
+
+
+def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False,
+                     cloud_hits=None):
+    truth_poses, ape, aligned, points, views, weights, ground, boxes = map_in_truth_frame(stamps, poses, sim, pipeline,
+                                                                                           config, cloud_hits)
     truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
     T_base_lidar = pipeline.extrinsics.T_base_lidar
-    # the map as the pipeline rebuilds it: its clouds moved by these poses, each point weighted by its voxel's hits
-    points, views, *weights = placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar, cloud_hits)
-    weights = weights[0] if weights else None
-    ground, boxes = map_trees(points, config)
 
     def scored(viewpoints, weights=weights):
         return scored_map(points, config, sim, truth_poses, landmarks, ground, boxes, viewpoints, weights)
@@ -689,10 +704,7 @@ def main() -> None:
         config, sim, pipeline, events, front_seconds, cloud_hits = load_or_record(site, args.speed, args.seed, args.duration, cache,
                                                                                   args.recount_hits, args.trajectory,
                                                                                   json.loads(args.slam) if args.slam else None)
-        recorded = config
-        if args.dbh:
-            config = config.model_copy(update={"dbh": type(config.dbh).model_validate(merge(config.dbh.model_dump(mode="json"),
-                                                                                             json.loads(args.dbh)))})
+        recorded, config = config, with_dbh_overrides(config, args.dbh)
         if args.unweighted:
             cloud_hits = None
         frames = [m for k, m in events if k == "frame"]

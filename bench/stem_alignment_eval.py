@@ -18,22 +18,12 @@ import time
 import numpy as np
 
 import graph_eval
-
-FAILURE_CM = 20.0
-
-
-def per_tree_errors(points, weights, config, sim, truth_poses, ground, boxes):
-    """Map DBH errors (cm) by truth index, and the summary, of one map."""
-    evaluation = graph_eval.scored_map(points, config, sim, truth_poses, (), ground, boxes, None, weights)
-    pairs = evaluation.pairs
-    errors = {int(t): 100 * float(e) for t, e in zip(pairs["truth_index"], pairs["error_m"])}
-    return errors, evaluation.summary()
+from graph_dbh_excess import common_trees
 
 
 def common_errors(errors: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The errors (cm) of one map and of the truth-pose map on the trees both score (failures left out)."""
-    common = [k for k in errors if k in truth and np.isfinite(errors[k]) and np.isfinite(truth[k])
-              and max(abs(errors[k]), abs(truth[k])) <= FAILURE_CM]
+    """The errors (cm) of one map and of the truth-pose map on the trees both score (``common_trees``)."""
+    common = common_trees(errors, truth)
     return np.array([errors[k] for k in common]), np.array([truth[k] for k in common])
 
 
@@ -76,58 +66,51 @@ def main() -> None:
         return
     if not args.cache:
         parser.error("--cache is required (or --pool)")
-    from slam.evaluation import trajectory_errors
     from slam.graph.config import GraphConfig
     from slam.graph.detect import make_dbh_detector
     from slam.stem_alignment import align_on_stems, stems_from_estimates
-    from slam.trees import map_trees, trees_on_map
+    from slam.trees import trees_on_map
 
     cache = args.cache.replace("SITE", args.site)
     config, sim, pipeline, events, _, hits = graph_eval.load_or_record(
         args.site, 1.0, args.seed, args.duration, cache, trajectory=args.trajectory,
         slam_overrides=json.loads(args.slam) if args.slam else None)
-    recorded = config
-    if args.dbh:
-        config = config.model_copy(update={"dbh": type(config.dbh).model_validate(
-            graph_eval.merge(config.dbh.model_dump(mode="json"), json.loads(args.dbh)))})
+    recorded, config = config, graph_eval.with_dbh_overrides(config, args.dbh)
     graph_config = GraphConfig.model_validate(graph_eval.merge(config.slam.graph.model_dump(), json.loads(args.graph) if args.graph else {}))
     detector = graph_eval.CachedDetector(make_dbh_detector(recorded), cache.replace(".pkl", "-detections.pkl"))
     backend, seconds = graph_eval.replay(events, graph_config, pipeline.extrinsics, detector)
     detector.save()
     stamps, poses = backend.trajectory()
     truth_poses = sim.base_poses(stamps)
-    T_base_lidar = pipeline.extrinsics.T_base_lidar
-    by_stamp = {float(s): p for s, p in zip(stamps, poses)}
-    points, _, weights = graph_eval.placed_clouds(pipeline._clouds, by_stamp, T_base_lidar, hits)
-    _, estimates = trees_on_map(points, config, weights=weights)
-    stems = stems_from_estimates(estimates, config.dbh.breast_height_m)
-    print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s, {len(stems)} stems", flush=True)
+    lidar_in_base = pipeline.extrinsics.T_base_lidar[:3, 3]
+
+    def refined(pose_array, kwargs):
+        """``align_on_stems`` from these poses, on the stems of their map's first DBH, as Pipeline.finish runs it."""
+        by_stamp = {float(s): p for s, p in zip(stamps, pose_array)}
+        points, _, weights = graph_eval.placed_clouds(pipeline._clouds, by_stamp, pipeline.extrinsics.T_base_lidar, hits)
+        _, estimates = trees_on_map(points, config, weights=weights)
+        started = time.perf_counter()
+        result = align_on_stems(pipeline._clouds, by_stamp, stems_from_estimates(estimates, config.dbh.breast_height_m),
+                                hits, lidar_in_base, **kwargs)
+        stats = {"align_s": round(time.perf_counter() - started, 1), **result.stats}
+        return np.stack([result.poses_by_stamp[float(s)] for s in stamps]), stats
 
     def score(name, pose_array, extra=None):
-        ape = trajectory_errors(stamps, pose_array, stamps, truth_poses)
-        aligned = np.einsum("ij,njk->nik", ape["alignment"], pose_array)
-        pts, _, w = graph_eval.placed_clouds(pipeline._clouds, dict(zip(stamps.tolist(), aligned)), T_base_lidar, hits)
-        ground, boxes = map_trees(pts, config)
-        errors, summary = per_tree_errors(pts, w, config, sim, truth_poses, ground, boxes)
+        truth, ape, _, points, _, weights, ground, boxes = graph_eval.map_in_truth_frame(stamps, pose_array, sim, pipeline,
+                                                                                         config, hits)
+        evaluation = graph_eval.scored_map(points, config, sim, truth, (), ground, boxes, None, weights)
+        errors = {int(t): 100 * float(e) for t, e in zip(evaluation.pairs["truth_index"], evaluation.pairs["error_m"])}
+        summary = evaluation.summary()
         return {"variant": name, "ape_rmse_cm": round(100 * ape["ape_rmse"], 3), **{k: summary[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")},
                 **(extra or {}), "errors": errors}
 
+    print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s", flush=True)
     rows = [score("truth poses", truth_poses), score("graph", poses)]
     for spec in args.align:
         kwargs = json.loads(spec)
-        started = time.perf_counter()
-        result = align_on_stems(pipeline._clouds, by_stamp, stems, hits, T_base_lidar[:3, 3], **kwargs)
-        align_s = time.perf_counter() - started
-        refined = np.stack([result.poses_by_stamp[float(s)] for s in stamps])
-        rows.append(score(f"aligned {spec}", refined, {"align_s": round(align_s, 1), **result.stats}))
+        rows.append(score(f"aligned {spec}", *refined(poses, kwargs)))
         if args.from_truth:
-            truth_by_stamp = {float(s): p for s, p in zip(stamps, truth_poses)}
-            truth_points, _, truth_weights = graph_eval.placed_clouds(pipeline._clouds, truth_by_stamp, T_base_lidar, hits)
-            _, truth_estimates = trees_on_map(truth_points, config, weights=truth_weights)
-            result = align_on_stems(pipeline._clouds, truth_by_stamp, stems_from_estimates(truth_estimates, config.dbh.breast_height_m),
-                                    hits, T_base_lidar[:3, 3], **kwargs)
-            refined = np.stack([result.poses_by_stamp[float(s)] for s in stamps])
-            rows.append(score(f"truth aligned {spec}", refined, result.stats))
+            rows.append(score(f"truth aligned {spec}", *refined(truth_poses, kwargs)))
     truth = rows[0]["errors"]
     for row in rows:
         e, t = common_errors(row["errors"], truth)
