@@ -119,7 +119,7 @@ class Pipeline:
         slam = config.slam
         self.motion = MotionPrior(self.extrinsics.T_base_imu[:3, :3], slip_window=slam.odom_slip_window)
         self.backend = make_backend(config, self.extrinsics)
-        self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
+        self.local_map = self._new_local_map()
         self._keep_clouds = slam.mode != "icp"
         self.map = self._empty_map()
         self._clouds: list[tuple[float, np.ndarray]] = []
@@ -245,7 +245,7 @@ class Pipeline:
         self._consecutive_fallbacks = self._consecutive_fallbacks + 1 if status != "ok" else 0
         if self._consecutive_fallbacks >= slam.max_consecutive_fallbacks:
             # lost: start a fresh local map from this scan at the odometry pose (the output map still never gets it)
-            self.local_map = LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
+            self.local_map = self._new_local_map()
             self.local_map.insert(transform_points(T, np.asarray(source.points())[:, :3]), T[:3, 3])
             self.counters["local_map_resets"] += 1
             self._consecutive_fallbacks = 0
@@ -295,6 +295,11 @@ class Pipeline:
             if self._cloud_slots is not None:
                 self._cloud_slots.append(slots[fresh])
         return detection_cloud
+
+    def _new_local_map(self) -> LocalMap:
+        """An empty registration target (the first scan's, and after ``max_consecutive_fallbacks``)."""
+        slam = self.config.slam
+        return LocalMap(slam.local_map_voxel, slam.local_map_radius, slam.local_map_rebuild_scans, num_threads=slam.num_threads)
 
     def _empty_map(self) -> VoxelMap | VoxelSet:
         """The map at ``map_voxel``: the output map in icp mode; in graph mode the coverage map (a ``VoxelSet``,

@@ -38,10 +38,16 @@ class Registration:
 
 
 def preprocess(points_base: np.ndarray, voxel: float, num_threads: int = 1):
-    """Downsample (voxel, metres) and estimate covariances: a small_gicp PointCloud ready for VGICP."""
+    """Downsample (voxel, metres) and estimate covariances: a small_gicp PointCloud ready for GICP.
+
+    The downsampling runs on one thread whatever ``num_threads`` says: small_gicp's parallel voxel grid gives each
+    thread's share of a voxel its own point, so its output changed from run to run (a few millimetres of pose after
+    a hundred scans). The covariances, one per point from its neighbours, are the same on any number of threads."""
     import small_gicp
 
-    cloud, _ = small_gicp.preprocess_points(np.asarray(points_base, np.float64), downsampling_resolution=voxel, num_neighbors=NUM_NEIGHBORS, num_threads=num_threads)
+    cloud = small_gicp.voxelgrid_sampling(np.asarray(points_base, np.float64), voxel, num_threads=1)
+    tree = small_gicp.KdTree(cloud, num_threads=num_threads)
+    small_gicp.estimate_covariances(cloud, tree, num_neighbors=NUM_NEIGHBORS, num_threads=num_threads)
     return cloud
 
 

@@ -120,6 +120,37 @@ def test_information_matrix_is_weak_along_a_corridor():
     assert not strict.ok and strict.reason == "degenerate" and strict.information is None
 
 
+def test_preprocessing_keeps_one_point_per_voxel_on_any_number_of_threads(mature_drive):
+    """The registration cloud and its covariances are the same on 1 and 2 threads, one point per voxel.
+
+    small_gicp's own parallel path (``preprocess_points``) gave each thread's share of a voxel its own point, so a
+    scan of this drive kept about 1 % more points on 2 threads, in an order that changed from run to run."""
+    from slam.localmap import voxel_keys
+    from slam.registration import preprocess
+
+    _, events = mature_drive
+    scan = next(msg for kind, _, msg in events if kind == "scan")
+    voxel = load_config(overrides=ICP).slam.registration_voxel
+    one = preprocess(scan.points, voxel, num_threads=1)
+    for _ in range(3):
+        two = preprocess(scan.points, voxel, num_threads=2)
+        np.testing.assert_array_equal(np.asarray(two.points()), np.asarray(one.points()))
+        np.testing.assert_array_equal(np.asarray(two.covs()), np.asarray(one.covs()))
+    points = np.asarray(one.points())[:, :3]
+    assert len(points) > 1000 and len(np.unique(voxel_keys(points, voxel))) == len(points)
+
+
+def test_poses_do_not_depend_on_the_thread_count(mature_drive):
+    """Two small_gicp threads give the poses of one to a micrometre over 100 scans (GICP's sums only change order)."""
+    _, events = mature_drive
+    events = events[: len(events) // 2]
+    _, one = _run(events, num_threads=1)
+    _, two = _run(events, num_threads=2)
+    assert len(one) == len(two) > 40
+    for a, b in zip(one, two):
+        np.testing.assert_allclose(b.T_world_base, a.T_world_base, atol=1e-6)
+
+
 def _cli(args: list[str]) -> int:
     """Exit code of ``treeslam ARGS`` run in process (typer exits with SystemExit on success)."""
     from treeslam.cli import main
