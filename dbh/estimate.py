@@ -31,6 +31,10 @@ STATUSES = ("ok", "too_few_points", "fit_failed", "outside_map")
 
 SELECTION_MARGIN_M = 1.0
 """Height band (beyond h/2 around breast height above the local DTM) pre-selected before the per-box cut, metres."""
+BOX_CELL_M = 0.5
+"""Grid cell of ``within_any_box``'s prefilter, metres (boxes are about a metre across)."""
+BOX_Z_MARGIN_M = 0.01
+"""``within_any_box`` keeps points this far above and below the boxes' z range, metres (float32 rounding)."""
 
 CONTINUITY_LAYERS = 6
 """Layers of the slice for the vertical-continuity test of RANSAC's scoring points."""
@@ -124,6 +128,36 @@ class TreeSlices:
         return estimate_normals(separated, q)
 
 
+def within_any_box(points: np.ndarray, boxes: list[TreeBox], cell_m: float = BOX_CELL_M) -> np.ndarray:
+    """Mask (N,) of the points (N, 3) that may lie in one of the boxes, conservatively: the point's ``cell_m`` grid
+    cell is within one cell of a box's xy extent and its z within the z range of the boxes there (1 cm margin).
+
+    One pass over the whole map in its own dtype, so that the per-box selection handles only the points near boxes."""
+    points = np.asarray(points)
+    if not boxes or len(points) == 0:
+        return np.zeros(len(points), bool)
+    lows = np.array([[b.xmin, b.ymin] for b in boxes], float)
+    highs = np.array([[b.xmax, b.ymax] for b in boxes], float)
+    origin = lows.min(axis=0) - 2.0 * cell_m
+    first = np.floor((lows - origin) / cell_m).astype(np.int64) - 1
+    last = np.floor((highs - origin) / cell_m).astype(np.int64) + 1
+    shape = tuple(int(n) for n in last.max(axis=0) + 2)
+    z_low = np.full(shape, np.inf, np.float32)
+    z_high = np.full(shape, -np.inf, np.float32)
+    for box, (i0, j0), (i1, j1) in zip(boxes, first, last):  # a few hundred boxes, not points
+        z_low[i0:i1 + 1, j0:j1 + 1] = np.minimum(z_low[i0:i1 + 1, j0:j1 + 1], box.zmin - BOX_Z_MARGIN_M)
+        z_high[i0:i1 + 1, j0:j1 + 1] = np.maximum(z_high[i0:i1 + 1, j0:j1 + 1], box.zmax + BOX_Z_MARGIN_M)
+    dtype = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
+    x, y, z = (points[:, k] for k in range(3))
+    i = np.floor((x - dtype.type(origin[0])) / dtype.type(cell_m))
+    j = np.floor((y - dtype.type(origin[1])) / dtype.type(cell_m))
+    on_grid = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
+    i = np.where(on_grid, i, 0).astype(np.int64)
+    j = np.where(on_grid, j, 0).astype(np.int64)
+    flat = i * shape[1] + j
+    return on_grid & (z >= z_low.ravel()[flat]) & (z <= z_high.ravel()[flat])
+
+
 def select_slices(
     points: np.ndarray,
     boxes: list[TreeBox],
@@ -141,15 +175,21 @@ def select_slices(
     points for the weighted fit.
     """
     thickness = config.slice_thickness_m if thickness_m is None else thickness_m
-    points = np.asarray(points, float)
+    points = np.asarray(points)
     if viewpoints is not None:
-        viewpoints = np.asarray(viewpoints, float)
+        viewpoints = np.asarray(viewpoints)
         if viewpoints.shape != points.shape:
             raise InputError(f"viewpoints must have the points' shape {points.shape}, got {viewpoints.shape}")
     if weights is not None:
-        weights = np.asarray(weights, float).reshape(-1)
+        weights = np.asarray(weights).reshape(-1)
         if len(weights) != len(points) or not np.all(np.isfinite(weights) & (weights > 0)):
             raise InputError(f"weights must be {len(points)} positive finite values, got {len(weights)}")
+    # the points no box can hold leave first, in the input's precision (a whole map is tens of millions of points);
+    # the rest, in their order, go on in float64 as before
+    inside = within_any_box(points, boxes)
+    points = np.asarray(np.compress(inside, points, axis=0), float)
+    viewpoints = None if viewpoints is None else np.asarray(np.compress(inside, viewpoints, axis=0), float)
+    weights = None if weights is None else np.asarray(np.compress(inside, weights), float)
     T = len(boxes)
     tree_ids = np.array([b.tree_id for b in boxes], np.int64)
     centers = np.array([b.center_xy for b in boxes], float).reshape(T, 2)

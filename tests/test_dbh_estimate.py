@@ -157,3 +157,37 @@ def test_viewpoints_travel_with_their_points_and_must_match_them(rng):
     assert with_rays.status == "ok" and abs(with_rays.dbh_m - 0.30) < 0.004
     with pytest.raises(InputError):
         estimate_trees(points, box, ground, DbhConfig(), viewpoints=views[:-1])
+
+
+def test_the_box_prefilter_keeps_every_point_a_box_holds_and_changes_no_slice(forest, rng):
+    """``within_any_box`` drops most of a map and none of the boxes' points, in float32 too (the map's dtype), so the
+    slices are those of every point taken in float64, point for point."""
+    from dbh.estimate import within_any_box
+
+    points, trees, ground = forest
+    boxes = boxes_for(trees[:10], slope=0.3)
+    # each box's two corners, as the float32 values nearest inside the box (on its faces to a float32 step)
+    low = np.array([[b.xmin, b.ymin, b.zmin] for b in boxes])
+    high = np.array([[b.xmax, b.ymax, b.zmax] for b in boxes])
+    low32, high32 = low.astype(np.float32), high.astype(np.float32)
+    low32 = np.where(low32 < low, np.nextafter(low32, np.float32(np.inf)), low32)
+    high32 = np.where(high32 > high, np.nextafter(high32, np.float32(-np.inf)), high32)
+    edges = np.vstack([low32, high32])
+    clutter = np.column_stack([rng.uniform(-30, 30, 20000), rng.uniform(-30, 30, 20000), rng.uniform(-2, 20, 20000)])
+    cloud = np.vstack([points, edges, clutter]).astype(np.float32)
+    in_a_box = np.zeros(len(cloud), bool)
+    for b in boxes:
+        in_a_box |= ((cloud[:, 0] >= b.xmin) & (cloud[:, 0] <= b.xmax) & (cloud[:, 1] >= b.ymin) & (cloud[:, 1] <= b.ymax)
+                     & (cloud[:, 2] >= b.zmin) & (cloud[:, 2] <= b.zmax))
+    kept = within_any_box(cloud, boxes)
+    assert np.all(kept[in_a_box]) and in_a_box[len(points):len(points) + len(edges)].all()
+    assert kept.sum() < 0.5 * len(cloud)  # most of the map leaves before the per-box cut
+    assert not within_any_box(cloud, []).any()
+    weights = rng.integers(1, 30, len(cloud)).astype(np.uint8)
+    fast = select_slices(cloud, boxes, ground, DbhConfig(), weights=weights)
+    # the selection as it ran before the prefilter: every point in float64, boxes cut from the whole map
+    everything = select_slices(cloud.astype(np.float64), boxes, ground, DbhConfig(), weights=weights.astype(float))
+    np.testing.assert_array_equal(fast.points, everything.points)
+    np.testing.assert_array_equal(fast.tree_index, everything.tree_index)
+    np.testing.assert_array_equal(fast.weights, everything.weights)
+    assert len(fast.points) > 1000
