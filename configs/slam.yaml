@@ -33,8 +33,8 @@ slam:
   max_jump_rotation_deg: 5.0
   # Registration whose Hessian is worse conditioned than this (degenerate geometry) falls back to odometry.
   max_condition_number: 100000.0
-  # Threads small_gicp may use for covariances and registration (the results do not depend on it; 2 gained 0-20 %
-  # over 1 on a 2-core host, nothing over 5 minutes, and took a fifth more CPU: docs/slam-frontend.md, "Two threads").
+  # Threads small_gicp may use for covariances and registration (the results do not depend on it; 2 gained up to 60 %
+  # over 1 on short runs on a 2-core host, nothing over 5 minutes, and took a fifth more CPU: docs/slam-frontend.md, "Two threads").
   num_threads: 1
   # Insert every n-th registered scan into the output map (the local map gets every scan).
   map_update_every: 1

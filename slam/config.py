@@ -51,8 +51,8 @@ class SlamConfig(StrictModel):
     max_consecutive_fallbacks: int = Field(10, ge=1)
     """After this many fallbacks in a row the local map restarts from the current scan at the odometry pose, scans."""
     num_threads: int = Field(1, ge=1, le=64)
-    """Threads small_gicp may use for covariances and registration (the results do not depend on it; 2 gained 0-20 %
-    over 1 on a 2-core host, nothing over 5 minutes, and took a fifth more CPU: docs/slam-frontend.md, "Two threads")."""
+    """Threads small_gicp may use for covariances and registration (the results do not depend on it; 2 gained up to 60 %
+    over 1 on short runs on a 2-core host, nothing over 5 minutes, and took a fifth more CPU: docs/slam-frontend.md, "Two threads")."""
     map_update_every: int = Field(1, ge=1)
     """Insert every n-th registered scan into the output map (the local map gets every scan)."""
     map_max_range: float = Field(30.0, gt=1, le=300)

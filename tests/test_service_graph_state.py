@@ -61,8 +61,9 @@ def test_graph_mode_resumes_from_a_checkpoint_with_the_same_ids_and_poses(drive,
     np.testing.assert_array_equal(stamps_a, stamps_b)
     assert np.max(np.abs(poses_a[:, :3, 3] - poses_b[:, :3, 3])) < 1e-3
     counts = {k: v for k, v in straight.stats().items() if not k.startswith(("time_", "isam2_")) and "_ms_" not in k}  # wall-clock timings differ
-    # counts exactly; the fitted figures (icp_scale, trunk_range_bias_m) to 1e-6: on two threads GICP's sums run in a
-    # varying order, which moves them by about 1e-11
+    # the counts exactly; the fitted figures (icp_scale, trunk_range_bias_m) to 1e-6: since the one-point-per-voxel
+    # registration cloud (a451181) the resumed run's agree with the uninterrupted run's to about 1e-11, not to the bit
+    # (preprocess itself gives the same bits every call; where the order of a sum changes is not found yet)
     assert {k: resumed.stats().get(k) for k in counts} == pytest.approx(counts, rel=1e-6)
     assert all(resumed.stats()[k] == v for k, v in counts.items() if isinstance(v, int))
     assert len(resumed._clouds) == len(straight._clouds)
