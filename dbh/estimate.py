@@ -147,7 +147,7 @@ def within_any_box(points: np.ndarray, boxes: list[TreeBox], cell_m: float = BOX
     for box, (i0, j0), (i1, j1) in zip(boxes, first, last):  # a few hundred boxes, not points
         z_low[i0:i1 + 1, j0:j1 + 1] = np.minimum(z_low[i0:i1 + 1, j0:j1 + 1], box.zmin - BOX_Z_MARGIN_M)
         z_high[i0:i1 + 1, j0:j1 + 1] = np.maximum(z_high[i0:i1 + 1, j0:j1 + 1], box.zmax + BOX_Z_MARGIN_M)
-    dtype = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
+    dtype = points.dtype if points.dtype in (np.float32, np.float64) else np.dtype(np.float64)  # integer maps too
     x, y, z = (points[:, k] for k in range(3))
     i = np.floor((x - dtype.type(origin[0])) / dtype.type(cell_m))
     j = np.floor((y - dtype.type(origin[1])) / dtype.type(cell_m))

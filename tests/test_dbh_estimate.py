@@ -183,6 +183,8 @@ def test_the_box_prefilter_keeps_every_point_a_box_holds_and_changes_no_slice(fo
     assert np.all(kept[in_a_box]) and in_a_box[len(points):len(points) + len(edges)].all()
     assert kept.sum() < 0.5 * len(cloud)  # most of the map leaves before the per-box cut
     assert not within_any_box(cloud, []).any()
+    unit = [TreeBox(1, 0.0, 0.0, 0.0, 1.0, 1.0, 2.0)]  # an integer map goes through in float64
+    np.testing.assert_array_equal(within_any_box(np.array([[0, 0, 1], [1, 1, 2], [3, 0, 1], [0, 0, 3]]), unit), [True, True, False, False])
     weights = rng.integers(1, 30, len(cloud)).astype(np.uint8)
     fast = select_slices(cloud, boxes, ground, DbhConfig(), weights=weights)
     # the selection as it ran before the prefilter: every point in float64, boxes cut from the whole map
