@@ -58,7 +58,10 @@ def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
             rss.append((round(t - t_first), rss_mb(), len(pipeline.map)))
         if max_scans and len(wall) >= max_scans:
             break
+    pipeline.stats()  # waits for the frames a back end in its own process still has in flight: they count
     total_wall, total_cpu = time.perf_counter() - start_wall, time.process_time() - start_cpu
+    backend_pid = getattr(pipeline.backend, "pid", None)
+    backend_cpu, backend_peak_mb = process_cpu_s(backend_pid), process_peak_rss_mb(backend_pid)
     rss.append((round(t - t_first), rss_mb(), len(pipeline.map)))
     f0 = time.perf_counter()
     result = pipeline.finish()
@@ -66,6 +69,7 @@ def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
     return {"mode": mode, "scans": len(wall), "wall_ms": [1e3 * x for x in wall], "cpu_ms": [1e3 * x for x in cpu],
             "total_wall_s": total_wall, "total_cpu_s": total_cpu, "rss": rss, "finish_s": time.perf_counter() - f0,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "backend_cpu_s": backend_cpu, "backend_peak_rss_mb": backend_peak_mb,
             "stages": {k[5:-2]: v for k, v in stats.items() if k.startswith("time_")},
             "keyframes_s": float(sum(getattr(pipeline.backend, "keyframe_seconds", []))),
             "isam2_s": float(sum(getattr(pipeline.backend, "update_seconds", []))),
@@ -100,6 +104,24 @@ def run_kiss(bag: str, n_scans: int) -> dict:
     return {"mode": "kiss-icp", "scans": len(wall), "wall_ms": wall, "cpu_ms": cpu}
 
 
+def process_cpu_s(pid: int | None) -> float | None:
+    """User + system CPU seconds of a live process (the graph back end's own process), None without one."""
+    if pid is None:
+        return None
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def process_peak_rss_mb(pid: int | None) -> float | None:
+    """Peak resident memory (VmHWM) of a live process, MB; None without one."""
+    if pid is None:
+        return None
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return None
+
+
 def child(args: list[str]) -> dict:
     """Run one measurement in a fresh interpreter; its JSON answer."""
     out = subprocess.run([sys.executable, __file__, *args], check=True, capture_output=True, text=True).stdout
@@ -113,9 +135,11 @@ def report(r: dict) -> None:
     print(f"\n== {r['mode']} mode: {n} scans ({n / 10:.0f} s of data), {r['fallbacks']} fallbacks, {graph}{r['trees']} trees")
     print(f"per scan, wall: median {np.median(wall):.1f} ms, p99 {np.percentile(wall, 99):.1f} ms, max {wall.max():.1f} ms; "
           f"CPU: median {np.median(cpu):.1f} ms, p99 {np.percentile(cpu, 99):.1f} ms")
-    hz_wall, hz_cpu = n / r["total_wall_s"], n / r["total_cpu_s"]
+    backend_cpu = r.get("backend_cpu_s") or 0.0
+    hz_wall, hz_cpu = n / r["total_wall_s"], n / (r["total_cpu_s"] + backend_cpu)
     print(f"end to end (decode + handle, IMU and odometry included; the closing finish() is not): {hz_wall:.1f} Hz = {hz_wall / 10:.2f}x real time on the wall clock; "
-          f"{hz_cpu:.1f} scans per CPU-second = {hz_cpu / 10:.2f}x real time")
+          f"{hz_cpu:.1f} scans per CPU-second = {hz_cpu / 10:.2f}x real time"
+          + (f" (the back end's own process included: {backend_cpu:.1f} of {r['total_cpu_s'] + backend_cpu:.1f} CPU s)" if backend_cpu else ""))
     minutes = [f"{m + 1}: {np.median(wall[600 * m:600 * (m + 1)]):.0f}/{np.median(cpu[600 * m:600 * (m + 1)]):.0f}"
                for m in range((n + 599) // 600)]
     print("median per scan by simulated minute, wall/CPU ms:", ", ".join(minutes))
@@ -123,7 +147,8 @@ def report(r: dict) -> None:
                 f"association, factors)" if r["mode"] == "graph" else "")
     print(f"stage seconds (all scans, wall): {({k: round(v, 1) for k, v in r['stages'].items()})}{back_end}")
     print("RSS MB (map voxels, millions) per simulated minute:", ", ".join(f"{t} s: {m:.0f} ({v / 1e6:.2f})" for t, m, v in r["rss"]),
-          f"| peak {r['peak_rss_mb']:.0f} MB | map {r['map_points']} points | finish (map rebuild + DBH) {r['finish_s']:.1f} s")
+          f"| peak {r['peak_rss_mb']:.0f} MB" + (f" (+ {r['backend_peak_rss_mb']:.0f} MB the back end's process)" if r.get("backend_peak_rss_mb") else "")
+          + f" | map {r['map_points']} points | finish (map rebuild + DBH) {r['finish_s']:.1f} s")
 
 
 def main() -> None:

@@ -145,6 +145,7 @@ slam:
     icp_min_sigma_rad: 0.002
     fallback_sigma_m: 1.0
     stem_alignment: true
+    own_process: true
     robust_kernel: cauchy
     robust_width: 2.0
     keyframe:

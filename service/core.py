@@ -215,7 +215,7 @@ class ServiceCore:
         pose = pose_payload(result.stamp, result.T_world_base, result.status, result.reason, self.pose_seq)
         self.last_pose = pose
         scan_stats = getattr(self.pipeline, "scan_stats", None)  # as of this scan, even with the next one in flight
-        self.pipeline_stats = dict(scan_stats() if scan_stats is not None else self.pipeline.stats())
+        self.pipeline_stats = dict(scan_stats() if scan_stats is not None else self.pipeline.stats(wait=False))
         self._scans_since_live_trees += 1
         self._take_job_reports()
         changed = list(result.trees_changed)

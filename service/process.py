@@ -24,11 +24,9 @@ starts a fresh one.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -36,6 +34,7 @@ import time
 from collections import Counter, deque
 from multiprocessing.connection import Connection
 
+from treeslam.child import die_with_parent, exit_description, reap, spawn_child
 from treeslam.errors import ServiceError
 
 log = logging.getLogger(__name__)
@@ -50,27 +49,6 @@ child still maps the one before it (``submit_scan``), instead of waiting for the
 
 class PipelineDied(ServiceError):
     """The pipeline's child process is gone (killed, crashed); its map since the last checkpoint is lost."""
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Exit when the parent is gone, even in the middle of a call (a thread polls the parent pid every second).
-
-    Not ``PR_SET_PDEATHSIG``: it fires when the *thread* that started the child ends, and the service
-    restarts a dead child from its worker thread.
-    """
-    if os.getppid() != parent_pid:
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            threading.Event().wait(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="treeslam-parent-watch", daemon=True).start()
-
-
-_CHILD_CODE = "import sys, json; sys.path[:0] = json.loads(sys.argv[1]); from service.process import child_main; child_main(int(sys.argv[2]), int(sys.argv[3]))"
-"""What the child interpreter runs (``sys.argv``: the parent's ``sys.path``, the socket fd, the parent pid)."""
 
 
 def child_main(fd: int, parent_pid: int) -> None:
@@ -89,7 +67,7 @@ def _serve(fd: int, parent_pid: int) -> None:
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent drains on SIGINT/SIGTERM, then closes the socket
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     conn = Connection(fd)
     from slam.pipeline import Pipeline  # the heavy imports, while the parent goes on until its first request
 
@@ -165,18 +143,9 @@ class PipelineProcess:
 
     # --- lifecycle --------------------------------------------------------
     def _start(self) -> None:
-        ours, theirs = socket.socketpair()  # both non-inheritable: only ``theirs`` is passed, by number
-        ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)  # capped by net.core.wmem_max
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-c", _CHILD_CODE, json.dumps(sys.path), str(theirs.fileno()), str(os.getpid())],
-                pass_fds=[theirs.fileno()],
-            )
-        finally:
-            theirs.close()  # only the child holds its end: it sees EOF when we close ours or die
-        self._process, self._conn = process, Connection(ours.detach())
+        self._process, self._conn = spawn_child("service.process:child_main", SOCKET_BUFFER_BYTES)
         self._conn.send(self._spec)
-        log.info("pipeline process %d started", process.pid)
+        log.info("pipeline process %d started", self._process.pid)
 
     @property
     def pid(self) -> int | None:
@@ -205,11 +174,7 @@ class PipelineProcess:
             self._conn.close()
             self._conn = None
         if self._process is not None:
-            try:
-                self._process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self._process.kill()
-                self._process.wait(timeout)
+            reap(self._process, timeout)
             self._process = None
 
     def __enter__(self) -> "PipelineProcess":
@@ -285,16 +250,12 @@ class PipelineProcess:
         process = self._process
         self._in_flight = 0  # the scans it was mapping are lost with it
         self._ready.clear()
-        try:
-            process.wait(2.0)
-        except subprocess.TimeoutExpired:  # alive but its socket broke: it cannot be used any more
-            process.kill()
-            process.wait(2.0)
+        reap(process, 2.0)  # alive but its socket broke: it cannot be used any more
         self.last_exitcode = process.returncode
         self.deaths += 1
         self._conn.close()
         self._conn = None
-        how = f"killed by signal {-process.returncode}" if process.returncode < 0 else f"exit code {process.returncode}"
+        how = exit_description(process.returncode)
         log.error("the pipeline process %d died during %s (%s): its map since the last checkpoint is lost", process.pid, method, how)
         raise PipelineDied(f"the pipeline process {process.pid} died during {method} ({how})") from exc
 
@@ -411,7 +372,7 @@ def scan_and_stats(pipeline, t, msg):
     last scan, and the seconds this took (what the service needs per scan)."""
     start = time.perf_counter()
     result = pipeline.handle_scan(t, msg)
-    return result, pipeline.stats(), _JOBS.reports(), time.perf_counter() - start
+    return result, pipeline.stats(wait=False), _JOBS.reports(), time.perf_counter() - start
 
 
 class BackgroundJobs:

@@ -71,4 +71,8 @@ def make_backend(config, extrinsics=None) -> Backend:
         from slam.graph import GraphBackend  # type: ignore[attr-defined]
     except ImportError:
         raise ConfigError("slam.mode 'graph' needs the GTSAM back end (slam.graph.GraphBackend), which is not available yet; use --mode icp") from None
+    if config.slam.graph.own_process:
+        from slam.graph.remote import RemoteBackend
+
+        return RemoteBackend(config, extrinsics)
     return GraphBackend(config, extrinsics)

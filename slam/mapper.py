@@ -95,7 +95,10 @@ def map_bag(bag_path: str | Path, out: str | Path, config, on_progress: Progress
         extra["rate_hz"] = scans / wall if wall > 0 else 0.0
         if not complete:
             log.warning("mapping stopped early after %d scans: writing a partial result", scans)
-        result = pipeline.finish(complete=complete, estimate_trees=estimate_trees)
+        try:
+            result = pipeline.finish(complete=complete, estimate_trees=estimate_trees)
+        finally:
+            pipeline.close()
         write_outputs(result, out, config, extra)
     result.stats.update(extra)
     return result

@@ -313,6 +313,12 @@ class Pipeline:
         self.timings[stage] += now - since
         return now
 
+    def close(self) -> None:
+        """Stop the graph back end's process (``slam.graph.own_process``); the pipeline is done with after this."""
+        close = getattr(self.backend, "close", None)
+        if close is not None:
+            close()
+
     # --- checkpoints -----------------------------------------------------------------------------
     def state(self) -> PipelineState:
         """A resumable snapshot for the service's crash-safe checkpoints.
@@ -398,14 +404,18 @@ class Pipeline:
         live = self.backend.trees()
         return live if live else list(self._trees)
 
-    def stats(self) -> dict[str, int | float]:
-        """Counters: scans, registered, fallbacks (and by reason), skipped (and by reason), map size, back-end counters."""
+    def stats(self, wait: bool = True) -> dict[str, int | float]:
+        """Counters: scans, registered, fallbacks (and by reason), skipped (and by reason), map size, back-end counters.
+
+        ``wait=False``: a back end in its own process (``slam.graph.own_process``) gives its counters as of the last
+        frame it placed, without waiting for the frames still in flight (what the service reports after each scan)."""
         out: dict[str, int | float] = {k: int(v) for k, v in self.counters.items()}
         for key in ("scans", "registered", "fallbacks", "skipped", "imu", "odom"):
             out.setdefault(key, 0)
         out["local_map_points"] = len(self.local_map)
         out.update({f"time_{k}_s": round(float(v), 4) for k, v in self.timings.items()})
-        out.update({k: v for k, v in self.backend.stats().items()})
+        backend_stats = self.backend.stats if wait else getattr(self.backend, "stats_so_far", self.backend.stats)
+        out.update(backend_stats())
         return out
 
     def map_hits(self, poses_by_stamp: dict[float, np.ndarray] | None = None) -> np.ndarray | None:

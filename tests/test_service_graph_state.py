@@ -80,7 +80,7 @@ def test_a_graph_restore_refuses_a_used_back_end_and_a_diverging_replay(drive):
     fresh = Pipeline(config, anchor=anchor)
     with pytest.raises(StateError, match="differs"):
         fresh.backend.restore(tampered)
-    assert len(fresh.backend.inputs) == 0 and fresh.backend.trajectory()[0].size == 0  # left untouched
+    assert len(fresh.backend.state().imu) == 0 and fresh.backend.trajectory()[0].size == 0  # left untouched
     fresh.backend.restore(checkpoint)
     np.testing.assert_array_equal(fresh.backend.keyframes()[1], first.backend.keyframes()[1])
 
@@ -147,7 +147,7 @@ def test_an_older_checkpoint_without_hits_still_restores(drive, tmp_path):
     untouched = Pipeline(config, anchor=anchor)
     with pytest.raises(StateError, match="hit counts"):
         untouched.restore(torn)
-    assert len(untouched.backend.inputs) == 0 and untouched.counters["scans"] == 0
+    assert len(untouched.backend.state().imu) == 0 and untouched.counters["scans"] == 0
     old = first.state()
     del old.__dict__["cloud_slots"], old.__dict__["cloud_hits"]  # what unpickling an older state gives
     resumed = Pipeline(config, anchor=anchor)

@@ -179,7 +179,8 @@ def test_a_scan_brings_the_stats_back_in_its_own_round_trip():
     from sim.api import simulate_events
     from treeslam.config import load_config
 
-    config = load_config(overrides={"slam": {"mode": "graph"}})
+    # the graph in the pipeline's own process: its stats after a scan are then exact, not as of the last frame placed
+    config = load_config(overrides={"slam": {"mode": "graph", "graph": {"own_process": False}}})
     fed = {"imu": 0, "odom": 0, "scan": 0}
     with PipelineProcess(config) as pipeline:
         for kind, t, msg in simulate_events(site="young", duration=1.0, seed=1):
@@ -252,7 +253,8 @@ def test_pipelined_scans_come_back_in_order_with_the_results_of_one_call_at_a_ti
     from treeslam.config import load_config
     from treeslam.errors import ServiceError
 
-    config = load_config(overrides={"slam": {"mode": "graph"}})
+    # the graph in the pipeline's own process: a scan's pose is then the graph's, not corrected as of a few frames back
+    config = load_config(overrides={"slam": {"mode": "graph", "graph": {"own_process": False}}})
     events = list(simulate_events(site="young", duration=2.0, seed=1))
     reference = Pipeline(config)
     expected = [r for r in (reference.handle(kind, t, msg) for kind, t, msg in events) if r is not None]
