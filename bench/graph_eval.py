@@ -112,6 +112,7 @@ def record(site: str, speed: float, seed: int, duration: float | None, trajector
     data = config.model_dump(mode="json")
     data["slam"] = merge(data["slam"], slam_overrides or {})
     data["slam"]["mode"] = "graph"  # keeps the per-scan clouds for rebuilding maps
+    data["slam"]["graph"]["own_process"] = False  # the recorder below takes the back end's place, in this process
     config = config_from_dict(data)
     sim = Simulation(config)
     pipeline = Pipeline(config)

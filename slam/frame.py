@@ -31,6 +31,10 @@ class Frame:
     """(M,3) float32 the deskewed cloud within ``slam.map_max_range``, one point per ``slam.map_voxel`` voxel of the
     map frame (the first of the scan's points in it), in the base frame, for trunk detection; None for frames that
     do not add to the map (fallbacks, skipped map updates, icp mode)."""
+    map_cloud_base: np.ndarray | None = None
+    """(N,3) float32 the deskewed cloud within ``slam.map_max_range`` (base frame), instead of
+    ``detection_cloud_base``, for a back end that keeps the coverage map itself (``slam.graph.own_process``): it
+    thins the cloud into the detection cloud and sends back the new voxels (``slam.localmap.cover_scan``)."""
 
 
 @dataclass(frozen=True)

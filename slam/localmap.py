@@ -466,6 +466,20 @@ class VoxelSet:
                    + self._seen_at.nbytes + self._passes.nbytes + self._hits.nbytes)
 
 
+def cover_scan(coverage: VoxelSet, stamp: float, T_world_base: np.ndarray, near: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Graph mode's map stage for one scan: its base-frame points ``near`` (N,3) float32, placed with the front end's
+    pose, go into the coverage map. Returns the detection cloud (the scan's first point per voxel, base frame) and,
+    when some voxels were new to their block's pass, those points (what the rebuild keeps) and their hit slots."""
+    from treeslam.geometry import transform_points
+
+    placed = transform_points(T_world_base, near.astype(np.float64))
+    first, fresh, slots = coverage.insert(placed, stamp, with_slots=True)
+    detection_cloud = near[first]
+    if not fresh.any():
+        return detection_cloud, None, None
+    return detection_cloud, detection_cloud[fresh], slots[fresh]
+
+
 class LocalMap:
     """The registration target: a voxel map of world points within ``radius`` of the vehicle.
 

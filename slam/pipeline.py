@@ -23,7 +23,7 @@ import numpy as np
 from slam.backend import OdometryBackend, make_backend
 from slam.deskew import deskew_scan
 from slam.frame import Extrinsics, Frame
-from slam.localmap import LocalMap, VoxelMap, VoxelSet
+from slam.localmap import LocalMap, VoxelMap, VoxelSet, cover_scan
 from slam.motion import MotionPrior
 from slam.registration import preprocess, register_scan
 from slam.types import ImuSample, OdomSample, Scan, TreeRecord
@@ -121,16 +121,17 @@ class Pipeline:
         self.backend = make_backend(config, self.extrinsics)
         self.local_map = self._new_local_map()
         self._keep_clouds = slam.mode != "icp"
-        self.map = self._empty_map()
-        self._clouds: list[tuple[float, np.ndarray]] = []
-        """Graph mode: per-scan map clouds (base frame) to rebuild the map from the optimised poses. Each keeps only
-        the points whose voxel ``self.map`` (placed with the poses known then) did not hold in the current pass of its
-        16 cm block (a pass ends when no scan saw the block for ``map_revisit_s``; two per block at most), so each
-        pass over a stem keeps its own sampling, a stop adds next to nothing and their total follows the mapped area
-        (twice at most), not the drive time."""
-        self._cloud_slots: list[np.ndarray] | None = []
-        """Graph mode, per cloud of ``_clouds``: each point's slot in ``self.map``'s hit counts (``VoxelSet.hits``);
-        None once unknown (after a restore from a checkpoint that kept no hits)."""
+        self._cloud_store: list[tuple[float, np.ndarray]] = []  # ``_clouds``
+        self._slot_store: list[np.ndarray] | None = []  # ``_cloud_slots``
+        coverage = getattr(self.backend, "coverage", None)
+        self._coverage_in_backend = coverage is not None
+        """Graph mode with the back end in its own process: the coverage map is there too (``slam.graph.remote``),
+        ``self.map`` is its proxy, and each scan's new voxels come back with the frame's reply (``_add_cloud``)."""
+        if self._coverage_in_backend:
+            self.map = coverage
+            self.backend.on_cloud = self._add_cloud
+        else:
+            self.map = self._empty_map()
         self.counters: Counter = Counter()
         self.timings: Counter = Counter()
         """Seconds spent per stage (deskew, preprocess, register, local_map, map), summed over scans."""
@@ -250,14 +251,20 @@ class Pipeline:
             self.counters["local_map_resets"] += 1
             self._consecutive_fallbacks = 0
         clock = self._lap("register", clock)
-        detection_cloud = None
+        detection_cloud = map_cloud = None
         if status == "ok":
             self.counters["registered"] += 1
             source_points = np.asarray(source.points())[:, :3]
             self.local_map.insert(transform_points(T, source_points), T[:3, 3])
             clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
-                detection_cloud = self._map_scan(stamp, T, np.compress(ranges <= slam.map_max_range, cloud_base, axis=0))
+                near = np.compress(ranges <= slam.map_max_range, cloud_base, axis=0)
+                if self._coverage_in_backend and self.backend.died is not None:
+                    self._map_here_from_now_on()
+                if self._coverage_in_backend:  # the back end's process maps it and sends its new voxels back
+                    map_cloud = near
+                else:
+                    detection_cloud = self._map_scan(stamp, T, near)
                 clock = self._lap("map", clock)
         if self._T_prev is not None:
             self.motion.set_constant_velocity(invert_se3(self._T_prev) @ T, stamp - self._t_prev)
@@ -275,6 +282,7 @@ class Pipeline:
             status=status,
             reason=reason,
             detection_cloud_base=detection_cloud,
+            map_cloud_base=map_cloud,
         )
         result = self.backend.add_frame(frame)
         return ScanResult(stamp, np.asarray(result.T_world_base), status, reason, list(result.trees_changed))
@@ -284,17 +292,62 @@ class Pipeline:
         end's pose ``T``. icp mode: into the output map. Graph mode: one pass over the coverage map gives the scan's
         2 cm voxels and which of them are new to their block's pass; the new ones go into ``_clouds`` for the rebuild.
         Returns graph mode's detection cloud (the scan's voxels, base frame), else None."""
-        placed = transform_points(T, near.astype(np.float64))
         if not self._keep_clouds:
-            self.map.insert(placed)
+            self.map.insert(transform_points(T, near.astype(np.float64)))
             return None
-        first, fresh, slots = self.map.insert(placed, stamp, with_slots=True)
-        detection_cloud = near[first]
-        if fresh.any():
-            self._clouds.append((stamp, detection_cloud[fresh]))
-            if self._cloud_slots is not None:
-                self._cloud_slots.append(slots[fresh])
+        detection_cloud, cloud, slots = cover_scan(self.map, stamp, T, near)
+        if cloud is not None:
+            self._add_cloud(stamp, cloud, slots)
         return detection_cloud
+
+    @property
+    def _clouds(self) -> list[tuple[float, np.ndarray]]:
+        """Graph mode: per-scan map clouds (base frame) to rebuild the map from the optimised poses (waits for the
+        frames a back end in its own process still maps). Each keeps only the points whose voxel the coverage map
+        (placed with the poses known then) did not hold in the current pass of its 16 cm block (a pass ends when no
+        scan saw the block for ``map_revisit_s``; two per block at most), so each pass over a stem keeps its own
+        sampling, a stop adds next to nothing and their total follows the mapped area (twice at most), not the drive
+        time."""
+        self._settle()
+        return self._cloud_store
+
+    @_clouds.setter
+    def _clouds(self, clouds: list[tuple[float, np.ndarray]]) -> None:
+        self._settle()
+        self._cloud_store = clouds
+
+    @property
+    def _cloud_slots(self) -> list[np.ndarray] | None:
+        """Graph mode, per cloud of ``_clouds``: each point's slot in the coverage map's hit counts (``VoxelSet.hits``);
+        None once unknown (after a restore from a checkpoint that kept no hits)."""
+        self._settle()
+        return self._slot_store
+
+    @_cloud_slots.setter
+    def _cloud_slots(self, slots: list[np.ndarray] | None) -> None:
+        self._settle()
+        self._slot_store = slots
+
+    def _settle(self) -> None:
+        """Wait until a back end in its own process has sent back every frame's map cloud."""
+        if self._coverage_in_backend:
+            self.backend.settle()
+            if self.backend.died is not None:
+                self._map_here_from_now_on()
+
+    def _map_here_from_now_on(self) -> None:
+        """The back end's process died with the coverage map: map the next scans here, in a fresh one. The clouds
+        kept so far stay; their hit counts are lost with it (the map's DBH goes unweighted)."""
+        log.warning("mapping the next scans in this process: the clouds kept so far stay, their hit counts are lost")
+        self._coverage_in_backend = False
+        self.map = self._empty_map()
+        self._slot_store = None
+
+    def _add_cloud(self, stamp: float, cloud: np.ndarray, slots: np.ndarray) -> None:
+        """Keep a scan's new voxels (base frame) and their hit slots for the rebuild from the optimised poses."""
+        self._cloud_store.append((stamp, cloud))
+        if self._slot_store is not None:
+            self._slot_store.append(slots)
 
     def _new_local_map(self) -> LocalMap:
         """An empty registration target (the first scan's, and after ``max_consecutive_fallbacks``)."""
@@ -335,7 +388,7 @@ class Pipeline:
             T_prev=None if self._T_prev is None else self._T_prev.copy(), t_prev=self._t_prev,
             recent_odom=list(self._recent_odom), motion=self.motion.state(),
             local_map=self.local_map.state(),
-            map_points=self.map.state() if isinstance(self.map, VoxelSet) else self.map.points().copy(),
+            map_points=self.map.state() if self._keep_clouds else self.map.points().copy(),
             clouds=list(self._clouds), backend=backend_state, trees=list(self._trees),
             consecutive_fallbacks=self._consecutive_fallbacks, **self._hits_state(),
         )
@@ -345,7 +398,7 @@ class Pipeline:
         if not self._keep_clouds or self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
             return {}
         slots = list(self._cloud_slots)
-        hits = np.concatenate([self.map.hits(s) for s in slots]) if slots else np.zeros(0, np.uint8)
+        hits = self.map.hits(np.concatenate(slots)) if slots else np.zeros(0, np.uint8)
         return {"cloud_slots": slots, "cloud_hits": hits}
 
     @staticmethod
@@ -385,7 +438,9 @@ class Pipeline:
         self._recent_odom = list(state.recent_odom)
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
-        if isinstance(state.map_points, dict):  # graph mode: the coverage map's own state
+        if isinstance(state.map_points, dict) and self._coverage_in_backend:  # graph mode: the coverage map's own state
+            self.map.load_state(state.map_points)
+        elif isinstance(state.map_points, dict):
             self.map = VoxelSet.from_state(state.map_points, revisit_s=self.config.slam.map_revisit_s)
         else:
             self.map = self._empty_map()
@@ -434,9 +489,13 @@ class Pipeline:
 
     def _cloud_hits(self) -> list[np.ndarray] | None:
         """Graph mode: each kept cloud's points' hit counts, or None when unknown (restored without them)."""
-        if self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
+        slots = self._cloud_slots
+        if slots is None or len(slots) != len(self._clouds):
             return None
-        return [self.map.hits(slots) for slots in self._cloud_slots]
+        if not slots:
+            return []
+        hits = self.map.hits(np.concatenate(slots))  # one call: the coverage map may be in the back end's process
+        return np.split(hits, np.cumsum([len(s) for s in slots[:-1]]))
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode

@@ -196,7 +196,8 @@ def test_graph_map_keeps_both_passes_of_a_stem_after_the_pose_correction():
         T[:2, 3] = x, y
         return T
 
-    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "graph", "map_revisit_s": 30.0}}))
+    # the map stage in this process (``_map_scan``), not in the graph back end's (``slam.graph.own_process``)
+    pipeline = Pipeline(load_config(overrides={"slam": {"mode": "graph", "map_revisit_s": 30.0, "graph": {"own_process": False}}}))
     true_pose = pose(-5.0, 0.0)
     to_base = np.linalg.inv(true_pose)
     passes = [(0.0, pose(-5.0, 0.0), stem(8000)), (120.0, pose(-5.0, 0.01), stem(8000))]  # (stamp, front-end pose, world points)
@@ -297,7 +298,7 @@ def test_hit_counts_remove_the_thinned_maps_dbh_bias(mode):
     errors = {"raw": [], "unweighted": [], "weighted": []}
     for _ in range(3):
         sweeps = _stem_sweeps(0.05, rng)
-        pipeline = Pipeline(load_config(overrides={"slam": {"mode": mode}}))
+        pipeline = Pipeline(load_config(overrides={"slam": {"mode": mode, "graph": {"own_process": False}}}))  # ``_map_scan`` here
         for i, sweep in enumerate(sweeps):
             pipeline._map_scan(0.1 * i, np.eye(4), sweep)
         poses = {0.1 * i: np.eye(4) for i in range(len(sweeps))}

@@ -88,7 +88,8 @@ def test_an_error_in_the_back_end_process_comes_back_with_its_type(both_ways):
 
 def test_a_killed_back_end_process_leaves_the_front_end_trajectory_its_map_and_trees(both_ways, caplog):
     """SIGKILL halfway: no exception reaches the caller; the trajectory falls back to the front end's poses
-    (every scan keeps one), the map and its DBH are still made, and a checkpoint says why it cannot be taken."""
+    (every scan keeps one), the pipeline maps the next scans itself, the map and its DBH are still made, and a
+    checkpoint says why it cannot be taken."""
     (_, remote, _), _ = both_ways
     results, finished, pipeline = _drive(own_process=True, kill_after_scans=40)
     assert "died (killed by signal 9)" in caplog.text
@@ -97,7 +98,8 @@ def test_a_killed_back_end_process_leaves_the_front_end_trajectory_its_map_and_t
     step = np.linalg.norm(np.diff(finished.poses[:, :3, 3], axis=0), axis=1)
     assert np.all(step < 0.3)  # the front end's poses: a continuous drive at 1 m/s, 10 Hz
     assert len(finished.map_points) > 0.9 * len(remote.map_points)
-    assert len([t for t in finished.trees if t.status == "ok"]) >= len([t for t in remote.trees if t.status == "ok"]) - 2
+    # the frames in flight at the kill and the hit counts are lost (the DBH goes unweighted), not the drive's second half
+    assert len([t for t in finished.trees if t.status == "ok"]) >= 0.8 * len([t for t in remote.trees if t.status == "ok"])
     with pytest.raises(BackendDied, match="no graph to checkpoint"):
         pipeline.state()
     assert pipeline.backend.died.startswith("the graph back end's process")

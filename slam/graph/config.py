@@ -248,9 +248,10 @@ class GraphConfig(StrictModel):
     trajectory stays the graph's. Needs the map's hit counts; skipped (``stem_alignment_skipped`` in the stats)
     without them or with fewer than 3 stems."""
     own_process: bool = True
-    """Run the back end in a process of its own (``slam.graph.remote``), so the front end goes on with the next
-    scans while a keyframe is detected and optimised; every output is the same as in one process. The poses and
-    tree changes each scan reports then lag up to a few frames behind the graph. Off on a one-core machine."""
+    """Run the back end and the map stage in a process of their own (``slam.graph.remote``), so the front end
+    goes on with the next scans while a keyframe is detected and optimised and the last scan is mapped; every
+    output is the same as in one process. The poses and tree changes each scan reports then lag a few frames
+    behind the graph. Turn it off on a one-core machine."""
     robust_kernel: Literal["huber", "cauchy"] = "cauchy"
     """Robust kernel of landmark and loop factors."""
     robust_width: float = Field(2.0, gt=0)

@@ -1,28 +1,35 @@
-"""The graph back end in a process of its own, so the front end never waits on a keyframe.
+"""The graph back end and the map stage in a process of their own, so the front end never waits on either.
 
-A keyframe costs the ``GraphBackend`` about 60 ms (trunk detection, association, loop search, ISAM2;
-``bench/pipeline_perf.py``), and the front end needs none of it: its poses, local map and motion prior are
-its own. ``RemoteBackend`` has the back end's methods and runs a ``GraphBackend`` in a child interpreter
-(``treeslam.child``): ``add_imu`` / ``add_odom`` go with the next frame, ``add_frame`` sends the frame and
-returns at once, and every other method waits for the frames in flight, then answers from the child.
-The child is given the very same calls in the very same order, so every result that does not come from
-``add_frame`` (``trajectory``, ``trees``, ``state``, ``smooth``, the final map and its DBH) is the one the
-in-process back end gives, bit for bit.
+A keyframe costs the ``GraphBackend`` about 60 ms (trunk detection, association, loop search, ISAM2), and
+graph mode's map stage (the scan's 2 cm voxels into the coverage map, ``slam.localmap.cover_scan``) about
+8 ms a scan (``bench/pipeline_perf.py``); the front end needs neither: its poses, local map and motion prior
+are its own. ``RemoteBackend`` has the back end's methods and runs a ``GraphBackend`` and the coverage map
+(``VoxelSet``) in a child interpreter (``treeslam.child``): ``add_imu`` / ``add_odom`` go with the next
+frame; ``add_frame`` sends the frame (with ``map_cloud_base``, the scan's points within ``map_max_range``)
+and returns at once; the child maps the cloud as ``Pipeline`` would in one process, gives the back end the
+detection cloud, and sends the scan's new voxels back, which reach ``on_cloud`` in frame order. Every other
+method waits for the frames in flight, then answers from the child; ``coverage`` (``RemoteCoverage``) is the
+proxy of the coverage map. The child is given the very same calls in the very same order, so every result
+that does not come from ``add_frame`` (``trajectory``, ``trees``, ``state``, ``smooth``, the clouds, their hit
+counts, the final map and its DBH) is the one the back end and map stage give in one process, bit for bit.
 
 What ``add_frame`` returns cannot wait for the child: its pose is the front end's, corrected by the latest
 correction the child reported (its pose for the last frame it placed times that frame's front-end pose,
-inverted), and its ``trees_changed`` are the trees the child changed in the frames it placed since.
-``stats_so_far()`` answers from the last reply too (the counters as of the last frame placed).
-Never more than ``MAX_FRAMES_IN_FLIGHT`` frames wait: past that ``add_frame`` waits for the oldest one.
+inverted; the first frame waits for its reply, which sets the graph's gravity-levelled frame), and its
+``trees_changed`` are the trees the child changed in the frames it placed since. ``stats_so_far()`` answers
+from the last reply too (the counters as of the last frame placed). Never more than ``MAX_FRAMES_IN_FLIGHT``
+frames wait: past that ``add_frame`` waits for the oldest one.
 
 The child's log records are re-logged here, under their own logger names.
 A child that dies (a crash, the OOM killer) is logged once, and from then on the front end's poses are the
-trajectory (what ``--mode icp`` gives): the graph's trees are lost, but no scan already mapped is, and
-``finish()`` still rebuilds the map and measures its trees. Only ``state`` / ``restore`` then raise ``BackendDied``.
+trajectory (what ``--mode icp`` gives) and ``Pipeline`` maps the next scans itself: the graph's trees, the
+frames in flight and the hit counts are lost, but no cloud already sent back is, and ``finish()`` still
+rebuilds the map and measures its trees. Only ``state`` / ``restore`` then raise ``BackendDied``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
@@ -51,6 +58,8 @@ SEND_BUFFER_BYTES = 4 << 20
 _FRAME, _CALL, _FEED = "frame", "call", "feed"
 _ATTRIBUTE = "attribute"  # a call that reads an attribute of the back end
 _LOST = object()  # what a call gives once the child is gone
+_COVERAGE = "coverage."  # a call on the child's coverage map (``VoxelSet``)
+_LOAD_COVERAGE = "load coverage"  # replace it with ``VoxelSet.from_state(state)``
 
 
 class BackendDied(TreeslamError):
@@ -97,8 +106,10 @@ def _serve(fd: int, parent_pid: int) -> None:
     root.handlers[:] = [records]
     root.setLevel(log_level)
     from slam.graph.backend import GraphBackend
+    from slam.localmap import VoxelSet, cover_scan
 
     backend = GraphBackend(config, extrinsics)
+    coverage = VoxelSet(config.slam.map_voxel, revisit_s=config.slam.map_revisit_s)  # as ``Pipeline`` makes it
     while True:
         try:
             kind, calls, request = conn.recv()
@@ -111,11 +122,21 @@ def _serve(fd: int, parent_pid: int) -> None:
             except Exception as exc:
                 error = error or exc
         try:  # every request gets a reply, in order: a feed's says whether its samples went in
-            if kind == _FRAME:
-                value = backend.add_frame(request)
+            if kind == _FRAME:  # the map stage first, as ``Pipeline._map_scan`` does in one process
+                cloud = slots = None
+                if request.map_cloud_base is not None:
+                    detection, cloud, slots = cover_scan(coverage, request.stamp, request.T_world_base, request.map_cloud_base)
+                    request = dataclasses.replace(request, detection_cloud_base=detection, map_cloud_base=None)
+                value = (backend.add_frame(request), cloud, slots)
             elif kind == _CALL:
                 method, args, kwargs = request
-                value = getattr(backend, args[0]) if method == _ATTRIBUTE else getattr(backend, method)(*args, **kwargs)
+                if method == _LOAD_COVERAGE:
+                    coverage, value = VoxelSet.from_state(args[0], revisit_s=config.slam.map_revisit_s), None
+                elif method.startswith(_COVERAGE):
+                    value = getattr(coverage, method[len(_COVERAGE):])
+                    value = value(*args, **kwargs) if callable(value) else value
+                else:
+                    value = getattr(backend, args[0]) if method == _ATTRIBUTE else getattr(backend, method)(*args, **kwargs)
             else:
                 value = None
             reply = ("ok", value) if error is None else ("err", error)
@@ -137,7 +158,7 @@ class RemoteBackend:
         self.config = config.slam.graph
         self._lock = threading.RLock()
         self._deferred: list[tuple[str, object]] = []
-        self._fronts: deque[np.ndarray] = deque()  # front-end poses of the frames in flight, oldest first
+        self._fronts: deque[tuple[float, np.ndarray]] = deque()  # (stamp, front-end pose) of the frames in flight, oldest first
         self._replies_due = 0  # requests sent whose replies are not read yet (frames and feeds)
         self._kinds: deque[str] = deque()  # the kind of each of those requests, oldest first
         self._correction = np.eye(4)  # back-end pose x front-end pose^-1 of the last frame the child placed
@@ -149,6 +170,11 @@ class RemoteBackend:
         self._closed = False
         self._front_stamps: list[float] = []
         self._front_poses: list[np.ndarray] = []
+        self.coverage = RemoteCoverage(self)
+        """The child's coverage map (graph mode's ``VoxelSet``): frames that carry ``map_cloud_base`` are mapped there."""
+        self.on_cloud = None
+        """``on_cloud(stamp, cloud, slots)``: called, in frame order, with each frame's new voxels (base frame, float32)
+        and their hit slots, as ``slam.localmap.cover_scan`` gives them (``Pipeline`` keeps them for the rebuild)."""
         self._process, self._conn = spawn_child("slam.graph.remote:backend_main", SEND_BUFFER_BYTES)
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._sender = threading.Thread(target=self._send_pickled, name="treeslam-backend-send", daemon=True)
@@ -200,7 +226,7 @@ class RemoteBackend:
                 self._front_poses.append(T_front)
             if self._dead is None:
                 self._send(_FRAME, frame)
-                self._fronts.append(T_front)
+                self._fronts.append((stamp, T_front))
                 # the first frame's reply sets the graph's frame (levelled on gravity): wait for it, so that no
                 # scan reports a pose in the front end's frame; after it, wait only when too many are in flight
                 self._read(wait=len(self._fronts) > MAX_FRAMES_IN_FLIGHT or not self._placed_any)
@@ -208,6 +234,11 @@ class RemoteBackend:
                 self._last_pose = self._correction @ T_front
             changed, self._changed = list(self._changed.values()), {}
             return FrameResult(T_world_base=self._last_pose.copy(), is_keyframe=False, trees_changed=changed)
+
+    def settle(self) -> None:
+        """Wait for the replies of every frame sent (their clouds reach ``on_cloud``)."""
+        with self._lock:
+            self._read(drain=True)
 
     @property
     def frames_pending(self) -> int:
@@ -240,11 +271,15 @@ class RemoteBackend:
             self._replies_due -= 1
             wait = False
             if kind == _FRAME:
-                T_front = self._fronts.popleft()
-                if tag == "ok" and np.all(np.isfinite(T_front)):
-                    self._correction = np.asarray(value.T_world_base, float) @ np.linalg.inv(T_front)
-                    self._placed_any = True
-                    for tree in value.trees_changed:
+                stamp, T_front = self._fronts.popleft()
+                if tag == "ok":
+                    result, cloud, slots = value
+                    if cloud is not None and self.on_cloud is not None:
+                        self.on_cloud(stamp, cloud, slots)
+                    if np.all(np.isfinite(T_front)):
+                        self._correction = np.asarray(result.T_world_base, float) @ np.linalg.inv(T_front)
+                        self._placed_any = True
+                    for tree in result.trees_changed:
                         self._changed[tree.tree_id] = tree
             if tag == "err":
                 raise value
@@ -368,3 +403,37 @@ class RemoteBackend:
         """Per keyframe: all its work in the child, seconds."""
         out = self._call(_ATTRIBUTE, "keyframe_seconds")
         return [] if out is _LOST else out
+
+
+class RemoteCoverage:
+    """The coverage map in the back end's process: the ``VoxelSet`` calls ``Pipeline`` makes, each a round trip
+    after the frames in flight. Once the child is gone they raise ``BackendDied`` (``Pipeline`` then maps here)."""
+
+    def __init__(self, backend: RemoteBackend) -> None:
+        self._backend = backend
+
+    def _call(self, method: str, *args):
+        out = self._backend._call(method, *args)
+        if out is _LOST:
+            raise BackendDied(f"{self._backend.died}: its coverage map is lost")
+        return out
+
+    def hits(self, slots: np.ndarray) -> np.ndarray:
+        return self._call(_COVERAGE + "hits", slots)
+
+    def set_hits(self, slots: np.ndarray, hits: np.ndarray) -> None:
+        self._call(_COVERAGE + "set_hits", slots, hits)
+
+    def state(self) -> dict:
+        return self._call(_COVERAGE + "state")
+
+    def load_state(self, state: dict) -> None:
+        """Replace the child's coverage map with ``VoxelSet.from_state(state)`` (a checkpoint's)."""
+        self._call(_LOAD_COVERAGE, state)
+
+    def __len__(self) -> int:
+        return self._call(_COVERAGE + "__len__")
+
+    @property
+    def nbytes(self) -> int:
+        return self._call(_COVERAGE + "nbytes")
