@@ -26,15 +26,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import signal
 import subprocess
-import sys
 import threading
 import time
 from collections import Counter, deque
 from multiprocessing.connection import Connection
 
-from treeslam.child import die_with_parent, exit_description, reap, spawn_child
+from treeslam.child import exit_description, reap, run_child, spawn_child
 from treeslam.errors import ServiceError
 
 log = logging.getLogger(__name__)
@@ -52,23 +50,13 @@ class PipelineDied(ServiceError):
 
 
 def child_main(fd: int, parent_pid: int) -> None:
-    """The child: build the pipeline from the first message, answer requests until EOF, then exit at once
-    (``os._exit``: tearing down a map of many GB is wasted time; the child has nothing to save)."""
-    try:
-        _serve(fd, parent_pid)
-    finally:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+    """The child: build the pipeline from the first message, answer requests until EOF, then exit at once."""
+    run_child(fd, parent_pid, _serve)
 
 
-def _serve(fd: int, parent_pid: int) -> None:
-    """Answer (deferred inertial calls, method, args, kwargs, progress) requests until EOF."""
-    from multiprocessing.connection import Connection
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent drains on SIGINT/SIGTERM, then closes the socket
-    die_with_parent(parent_pid)
-    conn = Connection(fd)
+def _serve(conn: Connection) -> None:
+    """Answer (deferred inertial calls, method, args, kwargs, progress) requests until EOF (the parent drains on
+    SIGINT/SIGTERM, then closes the socket)."""
     from slam.pipeline import Pipeline  # the heavy imports, while the parent goes on until its first request
 
     try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -35,6 +36,20 @@ def spawn_child(entry: str, send_buffer_bytes: int | None = None) -> tuple[subpr
     finally:
         theirs.close()  # only the child holds its end: it sees EOF when we close ours or die
     return process, Connection(ours.detach())
+
+
+def run_child(fd: int, parent_pid: int, serve) -> None:
+    """A child's whole life: ``serve(conn)`` on its end of the socket, then exit at once (``os._exit``: tearing
+    down a map of many GB is wasted time, and a child has nothing to save). SIGINT is ignored: the parent decides
+    when the child stops, by closing the socket."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        die_with_parent(parent_pid)
+        serve(Connection(fd))
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 def die_with_parent(parent_pid: int) -> None:

@@ -31,10 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import queue
-import signal
-import sys
 import threading
 from collections import deque
 from multiprocessing.reduction import ForkingPickler
@@ -42,7 +39,7 @@ from multiprocessing.reduction import ForkingPickler
 import numpy as np
 
 from slam.frame import Frame, FrameResult
-from treeslam.child import die_with_parent, exit_description, reap, spawn_child
+from treeslam.child import exit_description, reap, run_child, spawn_child
 from treeslam.errors import TreeslamError
 
 log = logging.getLogger(__name__)
@@ -83,20 +80,10 @@ class _ForwardRecords(logging.Handler):
 
 def backend_main(fd: int, parent_pid: int) -> None:
     """The child: build the back end from the first message, answer until EOF, then exit at once."""
-    try:
-        _serve(fd, parent_pid)
-    finally:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(0)
+    run_child(fd, parent_pid, _serve)
 
 
-def _serve(fd: int, parent_pid: int) -> None:
-    from multiprocessing.connection import Connection
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when we stop: it closes the socket
-    die_with_parent(parent_pid)
-    conn = Connection(fd)
+def _serve(conn) -> None:
     try:
         config, extrinsics, log_level = conn.recv()
     except (EOFError, OSError):
