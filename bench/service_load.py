@@ -8,7 +8,7 @@ site's true tree list (so every query has real work), which is what a
 restarted service serves. A bare Zenoh queryable replying the same bytes is
 measured in the same run as the peer (the floor of Zenoh + Python). The client
 sessions are opened before the drive starts, so the queries overlap all of it;
-the CPU that the pipeline child, the service and this process (clients and
+the CPU that the pipeline child (and its graph back end), the service and this process (clients and
 feeder) used during the drive is printed, with the child's CPU per scan (what
 10 Hz needs of a core, against what it got).
 
@@ -131,6 +131,18 @@ def _cpu_seconds(pid: int | None) -> float:
         return float("nan")
 
 
+def _children(pid: int | None) -> list[int]:
+    """The pids a process started (Linux /proc; none when it is gone): the pipeline child's graph back end."""
+    out: list[int] = []
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                out += [int(c) for c in f.read().split()]
+    except (OSError, TypeError, ValueError):
+        pass
+    return out
+
+
 def _status(session, prefix: str) -> dict:
     replies = list(session.get(f"{prefix}/status", timeout=5.0))
     return json.loads(replies[0].ok.payload.to_bytes()) if replies and replies[0].ok is not None else {}
@@ -219,6 +231,8 @@ def main() -> int:
             child_pid = (_status(feeder_session, prefix).get("pipeline_process") or {}).get("pid")
             clients = _open_clients(port, args.clients)  # before the drive, so that the queries overlap all of it
             pids = {"pipeline child": child_pid, "service (Zenoh, queries, worker)": service.pid, "this bench (clients, feeder)": os.getpid()}
+            for backend_pid in _children(child_pid):  # graph mode: the back end and map stage (``slam.graph.own_process``)
+                pids["graph back end"] = backend_pid
             cpu0, wall0, load0 = {k: _cpu_seconds(p) for k, p in pids.items()}, time.monotonic(), os.getloadavg()[0]
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
@@ -277,7 +291,9 @@ def main() -> int:
     handled_scans = max(int(handled.get("lidar") or 0), 1)
     print(f"{'CPU during the drive':>22}: " + ", ".join(f"{k} {v / wall:.2f} cores" for k, v in cpu.items())
           + f" over {wall:.1f} s; the child {1e3 * cpu['pipeline child'] / handled_scans:.1f} ms CPU per handled scan"
-          f" (10 Hz needs {cpu['pipeline child'] / handled_scans * 10:.2f} cores); load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
+          f" (10 Hz needs {cpu['pipeline child'] / handled_scans * 10:.2f} cores)"
+          + (f", its graph back end {1e3 * cpu['graph back end'] / handled_scans:.1f} ms" if "graph back end" in cpu else "")
+          + f"; load average {load0:.1f} -> {load1:.1f} on {os.cpu_count()} cores")
     ok = bool((service_fig["median_ms"] or not args.clients) and (not args.clients or (service_fig["median_ms"] < 10 and service_fig["p99_ms"] < 50)) and status.get("dropped_scans") == 0)
     print(f"{'targets':>22}: median < 10 ms, p99 < 50 ms, no dropped scans -> {'met' if ok else 'NOT met'}")
     return 0
