@@ -6,6 +6,7 @@ so the back end only records them. ``mode: graph`` uses ``slam.graph.GraphBacken
 
 from __future__ import annotations
 
+import logging
 from typing import Protocol
 
 import numpy as np
@@ -13,6 +14,8 @@ import numpy as np
 from slam.frame import Frame, FrameResult
 from slam.types import ImuSample, OdomSample, TreeRecord
 from treeslam.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 class Backend(Protocol):
@@ -74,5 +77,8 @@ def make_backend(config, extrinsics=None) -> Backend:
     if config.slam.graph.own_process:
         from slam.graph.remote import RemoteBackend
 
-        return RemoteBackend(config, extrinsics)
+        try:
+            return RemoteBackend(config, extrinsics)
+        except OSError as exc:  # no process to be had (fd or process limits): the same back end, in this process
+            log.warning("cannot start the graph back end's process (%s): it runs in this one", exc)
     return GraphBackend(config, extrinsics)

@@ -116,3 +116,43 @@ def test_close_ends_the_back_end_process():
         time.sleep(0.05)
     assert not os.path.exists(f"/proc/{pid}")
     assert "graph_backend_died" not in backend.stats()  # closed on purpose is not a death
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie (exited, not reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_a_pipeline_dropped_without_close_lets_its_back_end_process_go():
+    """No child outlives its pipeline: the sender thread holds no reference to the back end, whose finaliser then
+    closes the socket (a test suite or a long service would otherwise keep one idle child per pipeline made)."""
+    import gc
+
+    pipeline = Pipeline(_config(own_process=True, duration_s=2.0))
+    pid = pipeline.backend.pid
+    assert pipeline.backend.trajectory()[0].size == 0 and _running(pid)
+    del pipeline
+    gc.collect()
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and _running(pid):
+        time.sleep(0.05)
+    assert not _running(pid)
+
+
+def test_a_back_end_process_that_cannot_start_leaves_the_back_end_in_this_process(monkeypatch, caplog):
+    """``spawn_child`` failing (fd or process limits: OSError) is no reason to stop mapping."""
+    import slam.graph.remote as remote
+    from slam.backend import make_backend
+    from slam.graph import GraphBackend
+
+    def no_process(*args, **kwargs):
+        raise OSError(24, "Too many open files")
+
+    monkeypatch.setattr(remote, "spawn_child", no_process)
+    backend = make_backend(_config(own_process=True, duration_s=2.0))
+    assert isinstance(backend, GraphBackend)
+    assert "cannot start the graph back end's process" in caplog.text

@@ -33,6 +33,7 @@ import dataclasses
 import logging
 import queue
 import threading
+import weakref
 from collections import deque
 from multiprocessing.reduction import ForkingPickler
 
@@ -55,6 +56,7 @@ SEND_BUFFER_BYTES = 4 << 20
 _FRAME, _CALL, _FEED = "frame", "call", "feed"
 _ATTRIBUTE = "attribute"  # a call that reads an attribute of the back end
 _LOST = object()  # what a call gives once the child is gone
+_LET_GO = object()  # tells the sender thread to close the socket and end (the back end was collected)
 _COVERAGE = "coverage."  # a call on the child's coverage map (``VoxelSet``)
 _LOAD_COVERAGE = "load coverage"  # replace it with ``VoxelSet.from_state(state)``
 
@@ -138,6 +140,20 @@ def _serve(conn) -> None:
                        backend.stats(), records.take()))
 
 
+def _send_pickled(outbox: queue.SimpleQueue, conn) -> None:
+    """The sender thread: write each pickled message in order until ``None``, or ``_LET_GO`` (then close the socket
+    too); a failed write ends it (the reads then see the child gone). It holds no reference to its
+    ``RemoteBackend``, so a back end dropped without ``close()`` is collected, and its child sees EOF and exits."""
+    while (message := outbox.get()) is not None:
+        if message is _LET_GO:
+            conn.close()
+            return
+        try:
+            conn.send_bytes(message)
+        except (EOFError, OSError, ValueError):
+            return
+
+
 class RemoteBackend:
     """A ``GraphBackend`` in a child process, with its methods (see the module docstring for what waits)."""
 
@@ -164,8 +180,10 @@ class RemoteBackend:
         and their hit slots, as ``slam.localmap.cover_scan`` gives them (``Pipeline`` keeps them for the rebuild)."""
         self._process, self._conn = spawn_child("slam.graph.remote:backend_main", SEND_BUFFER_BYTES)
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
-        self._sender = threading.Thread(target=self._send_pickled, name="treeslam-backend-send", daemon=True)
+        self._sender = threading.Thread(target=_send_pickled, args=(self._outbox, self._conn), name="treeslam-backend-send", daemon=True)
         self._sender.start()
+        # a back end dropped without close(): its sender thread ends and its socket closes, so the child exits
+        weakref.finalize(self, self._outbox.put, _LET_GO)
         self._put((config, extrinsics, logging.getLogger().getEffectiveLevel()))
         log.info("graph back end process %d started", self._process.pid)
 
@@ -174,14 +192,6 @@ class RemoteBackend:
         less than a frame, and a write that waits for the child to read would make the front end wait on it."""
         self._outbox.put(bytes(ForkingPickler.dumps(message)))
 
-    def _send_pickled(self) -> None:
-        """The sender thread: write each pickled message in order until ``None`` (a failed write ends it: the
-        reads then see the child gone)."""
-        while (message := self._outbox.get()) is not None:
-            try:
-                self._conn.send_bytes(message)
-            except (EOFError, OSError, ValueError):
-                return
 
     @property
     def pid(self) -> int | None:
