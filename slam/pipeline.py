@@ -398,8 +398,14 @@ class Pipeline:
         if not self._keep_clouds or self._cloud_slots is None or len(self._cloud_slots) != len(self._clouds):
             return {}
         slots = list(self._cloud_slots)
-        hits = self.map.hits(np.concatenate(slots)) if slots else np.zeros(0, np.uint8)
-        return {"cloud_slots": slots, "cloud_hits": hits}
+        return {"cloud_slots": slots, "cloud_hits": self._joined_cloud_hits(slots)}
+
+    def _joined_cloud_hits(self, slots: list[np.ndarray]) -> np.ndarray:
+        """The hit counts of every kept cloud's points, joined in cloud order (``slots``: ``_cloud_slots``); a
+        coverage map in the back end's process answers from the slots it kept itself."""
+        if self._coverage_in_backend:
+            return self.map.cloud_hits()
+        return self.map.hits(np.concatenate(slots)) if slots else np.zeros(0, np.uint8)
 
     @staticmethod
     def _checked_hits(state: PipelineState) -> tuple[list[np.ndarray], np.ndarray, np.ndarray] | None:
@@ -439,7 +445,7 @@ class Pipeline:
         self.motion.restore(state.motion)
         self.local_map.restore(state.local_map)
         if isinstance(state.map_points, dict) and self._coverage_in_backend:  # graph mode: the coverage map's own state
-            self.map.load_state(state.map_points)
+            self.map.load_state(state.map_points, None if hits is None else hits[0])
         elif isinstance(state.map_points, dict):
             self.map = VoxelSet.from_state(state.map_points, revisit_s=self.config.slam.map_revisit_s)
         else:
@@ -494,8 +500,7 @@ class Pipeline:
             return None
         if not slots:
             return []
-        hits = self.map.hits(np.concatenate(slots))  # one call: the coverage map may be in the back end's process
-        return np.split(hits, np.cumsum([len(s) for s in slots[:-1]]))
+        return np.split(self._joined_cloud_hits(slots), np.cumsum([len(s) for s in slots[:-1]]))
 
     def map_points(self, poses_by_stamp: dict[float, np.ndarray] | None = None, on_progress: ProgressCallback | None = None) -> np.ndarray:
         """The output map (M,3) float32: incremental in icp mode, rebuilt from the back end's poses in graph mode

@@ -58,7 +58,8 @@ _ATTRIBUTE = "attribute"  # a call that reads an attribute of the back end
 _LOST = object()  # what a call gives once the child is gone
 _LET_GO = object()  # tells the sender thread to close the socket and end (the back end was collected)
 _COVERAGE = "coverage."  # a call on the child's coverage map (``VoxelSet``)
-_LOAD_COVERAGE = "load coverage"  # replace it with ``VoxelSet.from_state(state)``
+_LOAD_COVERAGE = "load coverage"  # replace it with ``VoxelSet.from_state(state)`` and its clouds' slots
+_CLOUD_HITS = "cloud hits"  # the hit counts of every cloud's points, in order (the slots never cross back)
 
 
 class BackendDied(TreeslamError):
@@ -99,6 +100,7 @@ def _serve(conn) -> None:
 
     backend = GraphBackend(config, extrinsics)
     coverage = VoxelSet(config.slam.map_voxel, revisit_s=config.slam.map_revisit_s)  # as ``Pipeline`` makes it
+    cloud_slots: list[np.ndarray] = []  # the slots of every cloud sent back (and of a checkpoint's): their hits stay here
     while True:
         try:
             kind, calls, request = conn.recv()
@@ -116,11 +118,16 @@ def _serve(conn) -> None:
                 if request.map_cloud_base is not None:
                     detection, cloud, slots = cover_scan(coverage, request.stamp, request.T_world_base, request.map_cloud_base)
                     request = dataclasses.replace(request, detection_cloud_base=detection, map_cloud_base=None)
+                    if slots is not None:
+                        cloud_slots.append(slots)
                 value = (backend.add_frame(request), cloud, slots)
             elif kind == _CALL:
                 method, args, kwargs = request
                 if method == _LOAD_COVERAGE:
                     coverage, value = VoxelSet.from_state(args[0], revisit_s=config.slam.map_revisit_s), None
+                    cloud_slots = list(args[1])
+                elif method == _CLOUD_HITS:
+                    value = coverage.hits(np.concatenate(cloud_slots)) if cloud_slots else np.zeros(0, np.uint8)
                 elif method.startswith(_COVERAGE):
                     value = getattr(coverage, method[len(_COVERAGE):])
                     value = value(*args, **kwargs) if callable(value) else value
@@ -424,9 +431,15 @@ class RemoteCoverage:
     def state(self) -> dict:
         return self._call(_COVERAGE + "state")
 
-    def load_state(self, state: dict) -> None:
-        """Replace the child's coverage map with ``VoxelSet.from_state(state)`` (a checkpoint's)."""
-        self._call(_LOAD_COVERAGE, state)
+    def load_state(self, state: dict, cloud_slots: list[np.ndarray] | None = None) -> None:
+        """Replace the child's coverage map with ``VoxelSet.from_state(state)`` (a checkpoint's) and the slots of the
+        clouds it holds (``cloud_hits`` answers for them, then for every cloud the child sends back after)."""
+        self._call(_LOAD_COVERAGE, state, list(cloud_slots or []))
+
+    def cloud_hits(self) -> np.ndarray:
+        """The hit counts (uint8) of every cloud's points, the clouds in order: ``hits`` of their slots joined,
+        without the slots (4 bytes a point) crossing to the child."""
+        return self._call(_CLOUD_HITS)
 
     def __len__(self) -> int:
         return self._call(_COVERAGE + "__len__")
