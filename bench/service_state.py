@@ -10,7 +10,7 @@
 The peer, measured in the same run on the same disk, is write-then-rename of
 the whole tree list as one JSON file with fsync (the other crash-safe option).
 
-    nice -n 10 .venv/bin/python bench/service_state.py [--graph 40]
+    nice -n 10 .venv/bin/python bench/service_state.py [--graph 40 [--in-process]]
 """
 
 from __future__ import annotations
@@ -55,8 +55,9 @@ def _write_then_rename(path: Path, trees: list[dict]) -> None:
         os.close(dir_fd)
 
 
-def graph_checkpoints(seconds: float, every_s: float = 5.0) -> None:
-    """Checkpoint a real graph-mode pipeline every ``every_s`` of a simulated drive; restore the last one."""
+def graph_checkpoints(seconds: float, every_s: float = 5.0, own_process: bool = True) -> None:
+    """Checkpoint a real graph-mode pipeline every ``every_s`` of a simulated drive; restore the last one
+    (``own_process``: the back end and the map stage in their own process, ``slam.graph.own_process``)."""
     import pickle
 
     from service.state import ServiceState
@@ -64,11 +65,13 @@ def graph_checkpoints(seconds: float, every_s: float = 5.0) -> None:
     from slam.pipeline import Pipeline
 
     config = make_config(site="mature", trajectory="loop", speed_m_s=1.0, duration_s=seconds)
-    config = config.model_copy(update={"slam": config.slam.model_copy(update={"mode": "graph"})})
+    graph = config.slam.graph.model_copy(update={"own_process": own_process})
+    config = config.model_copy(update={"slam": config.slam.model_copy(update={"mode": "graph", "graph": graph})})
     simulation = Simulation(config)
     anchor = simulation.truth_trajectory()
     pipeline = Pipeline(config, anchor=anchor)
-    print(f"graph mode, mature loop, {seconds:.0f} s at 1 m/s, a checkpoint every {every_s:.0f} s of driving")
+    where = "in a process of their own" if own_process else "in this process (--in-process)"
+    print(f"graph mode, mature loop, {seconds:.0f} s at 1 m/s, a checkpoint every {every_s:.0f} s of driving; back end and map stage {where}")
     print("  drive_s  state_ms  checkpoint_ms  written_MB  peer_full_pickle_ms  peer_MB  state_total_MB  clouds")
     with tempfile.TemporaryDirectory() as tmp:
         state = ServiceState(Path(tmp) / "state")
@@ -109,7 +112,7 @@ def main() -> int:
     from service.state import ServiceState
 
     if "--graph" in sys.argv:
-        graph_checkpoints(float(sys.argv[sys.argv.index("--graph") + 1]))
+        graph_checkpoints(float(sys.argv[sys.argv.index("--graph") + 1]), own_process="--in-process" not in sys.argv)
         return 0
 
     repeats = 100
