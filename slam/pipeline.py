@@ -259,8 +259,7 @@ class Pipeline:
             clock = self._lap("local_map", clock)
             if self.counters["registered"] % slam.map_update_every == 0:
                 near = np.compress(ranges <= slam.map_max_range, cloud_base, axis=0)
-                if self._coverage_in_backend and self.backend.died is not None:
-                    self._map_here_from_now_on()
+                self._map_here_if_backend_died()
                 if self._coverage_in_backend:  # the back end's process maps it and sends its new voxels back
                     map_cloud = near
                 else:
@@ -332,12 +331,13 @@ class Pipeline:
         """Wait until a back end in its own process has sent back every frame's map cloud."""
         if self._coverage_in_backend:
             self.backend.settle()
-            if self.backend.died is not None:
-                self._map_here_from_now_on()
+            self._map_here_if_backend_died()
 
-    def _map_here_from_now_on(self) -> None:
-        """The back end's process died with the coverage map: map the next scans here, in a fresh one. The clouds
+    def _map_here_if_backend_died(self) -> None:
+        """If the back end's process died with the coverage map: map the next scans here, in a fresh one. The clouds
         kept so far stay; their hit counts are lost with it (the map's DBH goes unweighted)."""
+        if not self._coverage_in_backend or self.backend.died is None:
+            return
         log.warning("mapping the next scans in this process: the clouds kept so far stay, their hit counts are lost")
         self._coverage_in_backend = False
         self.map = self._empty_map()

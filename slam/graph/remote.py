@@ -106,13 +106,12 @@ def _serve(conn) -> None:
             kind, calls, request = conn.recv()
         except (EOFError, OSError):
             return
-        error = None
         for name, sample in calls:  # add_imu / add_odom, in order (the graph back end counts what it rejects)
             try:
                 getattr(backend, name)(sample)
-            except Exception as exc:
-                error = error or exc
-        try:  # every request gets a reply, in order: a feed's says whether its samples went in
+            except Exception:  # logged (it comes back with the reply), never the loss of the frame after it
+                log.exception("graph back end: %s failed on a sample", name)
+        try:  # every request gets a reply, in order
             if kind == _FRAME:  # the map stage first, as ``Pipeline._map_scan`` does in one process
                 cloud = slots = None
                 if request.map_cloud_base is not None:
@@ -135,7 +134,7 @@ def _serve(conn) -> None:
                     value = getattr(backend, args[0]) if method == _ATTRIBUTE else getattr(backend, method)(*args, **kwargs)
             else:
                 value = None
-            reply = ("ok", value) if error is None else ("err", error)
+            reply = ("ok", value)
         except Exception as exc:
             reply = ("err", exc)
         try:
