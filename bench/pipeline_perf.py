@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from frontend_perf import rss_mb  # noqa: E402
+from frontend_perf import process_cpu_s, rss_mb  # noqa: E402
 
 
 def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
@@ -61,7 +61,7 @@ def run_mode(bag: str, mode: str, config: str | None, max_scans: int) -> dict:
     pipeline.stats()  # waits for the frames a back end in its own process still has in flight: they count
     total_wall, total_cpu = time.perf_counter() - start_wall, time.process_time() - start_cpu
     backend_pid = getattr(pipeline.backend, "pid", None)
-    backend_cpu, backend_peak_mb = process_cpu_s(backend_pid), process_peak_rss_mb(backend_pid)
+    backend_cpu, backend_peak_mb = (process_cpu_s(backend_pid), rss_mb(backend_pid, "VmHWM")) if backend_pid else (None, None)
     rss.append((round(t - t_first), rss_mb(), len(pipeline.map)))
     f0 = time.perf_counter()
     result = pipeline.finish()
@@ -102,24 +102,6 @@ def run_kiss(bag: str, n_scans: int) -> dict:
         wall.append(1e3 * (time.perf_counter() - w))
         cpu.append(1e3 * (time.process_time() - c))
     return {"mode": "kiss-icp", "scans": len(wall), "wall_ms": wall, "cpu_ms": cpu}
-
-
-def process_cpu_s(pid: int | None) -> float | None:
-    """User + system CPU seconds of a live process (the graph back end's own process), None without one."""
-    if pid is None:
-        return None
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def process_peak_rss_mb(pid: int | None) -> float | None:
-    """Peak resident memory (VmHWM) of a live process, MB; None without one."""
-    if pid is None:
-        return None
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    return None
 
 
 def child(args: list[str]) -> dict:

@@ -34,6 +34,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+from frontend_perf import process_cpu_s  # noqa: E402
 
 
 def _encode_drive(site: str, duration: float, topics) -> list[tuple[float, str, bytes]]:
@@ -119,16 +122,6 @@ def _query_clients(sessions: list, prefix: str, qps: float, seconds: float, exte
     for s in sessions:
         s.close()
     return np.array(latencies), errors[0], timeouts[0]
-
-
-def _cpu_seconds(pid: int | None) -> float:
-    """User + system CPU seconds of a process so far (Linux /proc; NaN when it is gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, TypeError, ValueError, IndexError):
-        return float("nan")
 
 
 def _children(pid: int | None) -> list[int]:
@@ -233,7 +226,7 @@ def main() -> int:
             pids = {"pipeline child": child_pid, "service (Zenoh, queries, worker)": service.pid, "this bench (clients, feeder)": os.getpid()}
             for backend_pid in _children(child_pid):  # graph mode: the back end and map stage (``slam.graph.own_process``)
                 pids["graph back end"] = backend_pid
-            cpu0, wall0, load0 = {k: _cpu_seconds(p) for k, p in pids.items()}, time.monotonic(), os.getloadavg()[0]
+            cpu0, wall0, load0 = {k: process_cpu_s(p) for k, p in pids.items()}, time.monotonic(), os.getloadavg()[0]
             feeder = threading.Thread(target=feed, daemon=True)
             feeder.start()
             if args.clients:
@@ -242,7 +235,7 @@ def main() -> int:
                 lat, errors, timeouts = np.zeros(0), 0, 0
             feeder.join(timeout=args.duration + 30)
             time.sleep(2.0)  # the last scans drain
-            cpu = {k: _cpu_seconds(p) - cpu0[k] for k, p in pids.items()}
+            cpu = {k: process_cpu_s(p) - cpu0[k] for k, p in pids.items()}
             wall, load1 = time.monotonic() - wall0, os.getloadavg()[0]
             status = _status(feeder_session, prefix)
             feeder_session.close()

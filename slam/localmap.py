@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from treeslam.geometry import transform_points
+
 #: Voxel (m) of the occupancy check done before registration.
 OVERLAP_VOXEL_M = 1.0
 _KEY_BITS = 21
@@ -470,8 +472,6 @@ def cover_scan(coverage: VoxelSet, stamp: float, T_world_base: np.ndarray, near:
     """Graph mode's map stage for one scan: its base-frame points ``near`` (N,3) float32, placed with the front end's
     pose, go into the coverage map. Returns the detection cloud (the scan's first point per voxel, base frame) and,
     when some voxels were new to their block's pass, those points (what the rebuild keeps) and their hit slots."""
-    from treeslam.geometry import transform_points
-
     placed = transform_points(T_world_base, near.astype(np.float64))
     first, fresh, slots = coverage.insert(placed, stamp, with_slots=True)
     detection_cloud = near[first]

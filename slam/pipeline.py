@@ -516,12 +516,13 @@ class Pipeline:
             stamps, poses = self.backend.trajectory()
             poses_by_stamp = {float(s): p for s, p in zip(stamps, poses)}
         moved = []
-        for i, (stamp, cloud) in enumerate(self._clouds):
+        clouds = self._clouds  # waits once for a back end in its own process
+        for i, (stamp, cloud) in enumerate(clouds):
             T = poses_by_stamp.get(stamp)
             if T is not None:
                 moved.append(transform_points(T, cloud.astype(np.float64)).astype(np.float32))
             if on_progress:
-                on_progress(i + 1, len(self._clouds))
+                on_progress(i + 1, len(clouds))
         return np.concatenate(moved) if moved else np.zeros((0, 3), np.float32)
 
     def _align_on_stems(self, by_stamp: dict, estimates: list) -> tuple[dict | None, dict]:

@@ -164,12 +164,10 @@ class RemoteBackend:
     """A ``GraphBackend`` in a child process, with its methods (see the module docstring for what waits)."""
 
     def __init__(self, config, extrinsics=None) -> None:
-        self.config = config.slam.graph
         self._lock = threading.RLock()
         self._deferred: list[tuple[str, object]] = []
         self._fronts: deque[tuple[float, np.ndarray]] = deque()  # (stamp, front-end pose) of the frames in flight, oldest first
-        self._replies_due = 0  # requests sent whose replies are not read yet (frames and feeds)
-        self._kinds: deque[str] = deque()  # the kind of each of those requests, oldest first
+        self._kinds: deque[str] = deque()  # the kind of each request sent whose reply is not read yet, oldest first
         self._correction = np.eye(4)  # back-end pose x front-end pose^-1 of the last frame the child placed
         self._last_pose = np.eye(4)
         self._placed_any = False  # a frame's reply has set ``_correction``
@@ -261,17 +259,15 @@ class RemoteBackend:
         self._put((kind, calls, request))
         if kind != _CALL:  # a call's reply is read by ``_call`` itself
             self._kinds.append(kind)
-            self._replies_due += 1
 
     def _read(self, wait: bool = False, drain: bool = False) -> None:
         """Read the replies that came (``wait``: at least one; ``drain``: all that are due) and raise the first error."""
-        while self._replies_due and self._dead is None and (drain or wait or self._conn.poll()):
+        while self._kinds and self._dead is None and (drain or wait or self._conn.poll()):
             reply = self._receive()
             if reply is None:
                 return
             tag, value = reply
             kind = self._kinds.popleft()
-            self._replies_due -= 1
             wait = False
             if kind == _FRAME:
                 stamp, T_front = self._fronts.popleft()
@@ -323,7 +319,6 @@ class RemoteBackend:
         self._conn.close()
         self._fronts.clear()
         self._kinds.clear()
-        self._replies_due = 0
         log.error("%s: its graph and trees are lost; the trajectory is the front end's from here on (as --mode icp), "
                   "and the map and its DBH are still made", self._dead)
 
