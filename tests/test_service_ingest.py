@@ -103,7 +103,10 @@ def live(request):
     # icp mode: these tests are about the transport path; the synthetic IMU (at rest) and odometry (1 m/s)
     # disagree on purpose-free details a factor graph would weigh
     config = load_config(overrides={
-        "service": {"input": {"key_style": style, "max_payload_bytes": 400_000}, "queues": {"lidar_ring": 64}},
+        # a scan waits up to 2 s (0.25 s by default) for the IMU that covers its sweep: the test that the wait
+        # happens sends the late IMU 0.1 s after the scan, which a loaded CI host can stretch past 0.25 s
+        "service": {"input": {"key_style": style, "max_payload_bytes": 400_000},
+                    "queues": {"lidar_ring": 64, "sync_timeout_s": 2.0}},
         "slam": {"mode": "icp"},
     })
     config.service.session = loopback_session(port)
