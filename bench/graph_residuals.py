@@ -149,7 +149,7 @@ def main() -> None:
     from slam.graph.config import GraphConfig
     from slam.graph.detect import make_dbh_detector
 
-    config, sim, pipeline, events, _ = graph_eval.load_or_record("", 0.0, 0, None, args.cache)
+    config, sim, pipeline, events, _, _ = graph_eval.load_or_record("", 0.0, 0, None, args.cache)
     graph_config = GraphConfig.model_validate(graph_eval.merge(config.slam.graph.model_dump(), json.loads(args.variant)))
     detector = graph_eval.CachedDetector(make_dbh_detector(config), args.cache.replace(".pkl", "-detections.pkl"))
     with FactorTags(backend_module) as tagger:

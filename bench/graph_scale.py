@@ -125,8 +125,10 @@ def main() -> None:
 
     for site in args.sites.split(","):
         cache = args.cache.replace("SITE", site) if args.cache else ""
-        config, sim, pipeline, events, front_seconds = graph_eval.load_or_record(site, args.speed, args.seed, args.duration, cache)
+        config, sim, pipeline, events, front_seconds, hits = graph_eval.load_or_record(site, args.speed, args.seed,
+                                                                                      args.duration, cache)
         frames = [m for k, m in events if k == "frame"]
+        detection_clouds = {float(f.stamp): f.detection_cloud_base for f in frames}
         stamps = np.array([f.stamp for f in frames])
         trajectories = {"icp (front end)": np.stack([f.T_world_base for f in frames])}
         detector = graph_eval.CachedDetector(make_dbh_detector(config), cache.replace(".pkl", "-detections.pkl") if cache else "")
@@ -148,7 +150,7 @@ def main() -> None:
             if args.dbh and not (args.skip_icp_dbh and name.startswith("icp")):
                 runs = [("", poses)] + ([("rescaled_", rescaled(poses, scale))] if args.rescaled else [])
                 for prefix, p in runs:
-                    r = graph_eval.evaluate_variant(name, stamps, p, [], sim, pipeline, config)
+                    r = graph_eval.evaluate_variant(name, stamps, p, [], sim, pipeline, config, detection_clouds, cloud_hits=hits)
                     for key in ("ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm"):
                         row[prefix + key] = r.get(key)
             print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
