@@ -20,7 +20,10 @@ between its breast-height axes fitted (``dbh.estimate.estimate_trees``, the map
 DBH's settings, boxes and ground) on the first-pass cloud and on the last-pass
 cloud (the first and last 15 % of the scans, each scan's whole detection cloud
 thinned to the map voxel). Each pass sees a stem from its own side, so that measure
-holds each fit's one-sided bias too (its floor with the true poses is 1.1-1.8 cm). ``doubling_joint_*`` is the
+holds each fit's one-sided bias too (its floor with the true poses is 1.1-1.8 cm): on a one-sided arc a free
+radius trades off against the centre's range. ``doubling_given_radius_*`` is the issue's measure with each pass's
+axes fitted on that pass alone with the stem's radius given, the map DBH's (``given_radius_doubling``: every scan's
+points, not thinned, a 1 m slice, Tukey-weighted; floor with the true poses 0.31-0.50 cm). ``doubling_joint_*`` is the
 issue's measure made precise: the same trees' two axes refitted on both passes' points together, every scan's points
 (not thinned), a 1 m slice, each pass its own axis and ONE radius per stem (``fit_joint_axes``), so that an arc's
 centre no longer trades off against a radius of its own. ``doubling_poses_*`` isolates what the poses
@@ -48,6 +51,7 @@ import json
 import os
 import pickle
 import time
+import typing
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -191,6 +195,9 @@ def known_fields(model, data: dict) -> dict:
             print(f"# recording: dropped the config key {model.__name__}.{key} (not in this code)", flush=True)
             continue
         kind = field.annotation
+        if value is None and type(None) not in typing.get_args(kind) and kind is not type(None):
+            print(f"# recording: {model.__name__}.{key} = None, which this code does not take: its default", flush=True)
+            continue
         out[key] = known_fields(kind, value) if isinstance(kind, type) and issubclass(kind, BaseModel) and isinstance(value, dict) else value
     return out
 
@@ -421,6 +428,24 @@ class JointAxes:
     ok: np.ndarray
 
 
+def tukey_weights(res, mask):
+    """Tukey biweights (B, M) of residuals ``res (B, M)`` (m) where ``mask``: cut at ``JOINT_TUKEY_C`` robust scales
+    (1.4826 median |residual|, at least ``JOINT_MIN_SCALE_M``) of each row's residuals; 0 off the mask."""
+    scale = 1.4826 * np.nanmedian(np.where(mask, np.abs(res), np.nan), axis=1)
+    cut = JOINT_TUKEY_C * np.maximum(np.nan_to_num(scale, nan=1.0), JOINT_MIN_SCALE_M)
+    return np.where(mask, np.clip(1.0 - (res / cut[:, None]) ** 2, 0.0, None) ** 2, 0.0)
+
+
+def gauss_newton_step(w, J, res):
+    """Per row b, the weighted Gauss-Newton step (B, P) of residuals ``res (B, M)`` with weights ``w (B, M)`` and
+    Jacobian ``J (B, M, P)`` (lightly damped, so that a parameter no point holds stays put); 0 where not finite."""
+    n = J.shape[-1]
+    H = np.einsum("bm,bmi,bmj->bij", w, J, J)
+    H += 1e-6 * np.einsum("bii->bi", H)[:, :, None] * np.eye(n) + 1e-12 * np.eye(n)
+    step = np.linalg.solve(H, -np.einsum("bm,bmi,bm->bi", w, J, res)[..., None])[..., 0]
+    return np.where(np.isfinite(step), step, 0.0)
+
+
 def fit_joint_axes(xy, dz, side, mask, centers, tilts, radius, max_radius=1.0, iterations=JOINT_ITERATIONS,
                    min_inliers=JOINT_MIN_INLIERS):
     """Robust joint fit of B stems seen on two passes: padded slice points ``xy (B, M, 2)`` with their height above
@@ -440,19 +465,14 @@ def fit_joint_axes(xy, dz, side, mask, centers, tilts, radius, max_radius=1.0, i
         diff = xy - c - t * dz[..., None]
         rho = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
         res = rho - theta[:, None, 8]
-        scale = 1.4826 * np.nanmedian(np.where(mask, np.abs(res), np.nan), axis=1)
-        cut = JOINT_TUKEY_C * np.maximum(np.nan_to_num(scale, nan=1.0), JOINT_MIN_SCALE_M)
-        w = np.where(mask, np.clip(1.0 - (res / cut[:, None]) ** 2, 0.0, None) ** 2, 0.0)
+        w = tukey_weights(res, mask)
         u = -diff / rho[..., None]  # d res / d c_k
         J = np.zeros(xy.shape[:2] + (9,))
         for k in (0, 1):
             J[..., 4 * k:4 * k + 2] = u * on[k][..., None]
             J[..., 4 * k + 2:4 * k + 4] = u * (dz * on[k])[..., None]
         J[..., 8] = -1.0
-        H = np.einsum("bm,bmi,bmj->bij", w, J, J)
-        H += 1e-6 * np.einsum("bii->bi", H)[:, :, None] * np.eye(9) + 1e-12 * np.eye(9)
-        step = np.linalg.solve(H, -np.einsum("bm,bmi,bm->bi", w, J, res)[..., None])[..., 0]
-        theta = theta + np.where(np.isfinite(step), step, 0.0)
+        theta = theta + gauss_newton_step(w, J, res)
     kept = np.stack([((w > 0) & one).sum(axis=1) for one in on], axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         rms = np.sqrt((w * res ** 2).sum(axis=1) / w.sum(axis=1))
@@ -500,6 +520,82 @@ def joint_doubling(pass_clouds, ground, boxes, truth_xy, config, fits=None, thic
     axes = joint_pass_axes(pass_clouds, ground, boxes, config, fits, thickness_m) if boxes else None
     return _per_true_tree(boxes, truth_xy, [None if axes is None else [axes]],
                           lambda i: float(np.linalg.norm(axes[i][0] - axes[i][1])))
+
+
+def fit_axes_given_radius(xy, dz, mask, centers, tilts, radius, iterations=JOINT_ITERATIONS, min_inliers=JOINT_MIN_INLIERS):
+    """Robust fit of B stem axes, each on its own points, with each stem's radius given: padded slice points
+    ``xy (B, M, 2)`` at heights ``dz (B, M)`` above breast height, real where ``mask (B, M)``; an axis' centre c at
+    dz = 0 and its tilt t minimise sum w (|xy - c - t dz| - r)^2 (Gauss-Newton, Tukey weights re-taken every
+    iteration) from ``centers (B, 2)``, ``tilts (B, 2)``, with r = ``radius (B,)`` fixed. A one-sided arc holds its
+    centre's range poorly when the radius is free (the two trade off); with the radius known it holds it to the
+    radius' error. Returns (centres (B, 2), tilts (B, 2), points kept (B,), ok (B,)): not ``ok`` with fewer than
+    ``min_inliers`` kept or a centre moved farther than ``JOINT_MAX_MOVE_M`` from its start. Metres."""
+    xy, dz, mask = np.asarray(xy, float), np.asarray(dz, float), np.asarray(mask, bool)
+    start = np.asarray(centers, float)
+    theta = np.concatenate([start, np.asarray(tilts, float)], axis=1)
+    radius = np.asarray(radius, float)
+    for _ in range(max(iterations, 1)):
+        diff = xy - theta[:, None, 0:2] - theta[:, None, 2:4] * dz[..., None]
+        rho = np.maximum(np.linalg.norm(diff, axis=-1), 1e-9)
+        res = rho - radius[:, None]
+        w = tukey_weights(res, mask)
+        u = -diff / rho[..., None]
+        theta = theta + gauss_newton_step(w, np.concatenate([u, u * dz[..., None]], axis=-1), res)
+    kept = ((w > 0) & mask).sum(axis=1)
+    ok = (np.all(np.isfinite(theta), axis=1) & (kept >= min_inliers)
+          & (np.linalg.norm(theta[:, 0:2] - start, axis=1) <= JOINT_MAX_MOVE_M))
+    return theta[:, 0:2], theta[:, 2:4], kept, ok
+
+
+def given_radius_pass_axes(pass_clouds, ground, boxes, config, fits, radius_by_tree, thickness_m=JOINT_SLICE_M):
+    """``{tree_id: (2, 2)}``: the first-pass and last-pass breast-height axes (m) of every tree with an ``ok``
+    library fit on both passes (``fits``, the starts) and a radius in ``radius_by_tree`` (m, the map DBH's), each
+    pass's axis fitted on that pass's slice points alone (``fit_axes_given_radius``, a ``thickness_m`` slice)."""
+    from dbh.estimate import select_slices
+    from dbh.fit import pad_groups
+
+    both = [b for b in boxes if b.tree_id in radius_by_tree and all(b.tree_id in one for one in fits)]
+    if not both:
+        return {}
+    radius = np.array([radius_by_tree[b.tree_id] for b in both])
+    axes, ok = [], np.ones(len(both), bool)
+    for k, (points, _) in enumerate(pass_clouds):
+        cut = select_slices(points, both, ground, config.dbh, thickness_m=thickness_m)
+        values = np.column_stack([cut.points[:, :2], cut.points[:, 2] - cut.breast_z[cut.tree_index]])
+        padded, mask, _ = pad_groups(values, cut.tree_index, len(both), JOINT_MAX_POINTS, np.random.default_rng(config.dbh.seed))
+        starts = [fits[k][b.tree_id] for b in both]
+        centers = np.array([[e.x, e.y] for e in starts])
+        tilts = np.array([np.array(e.axis[:2]) / e.axis[2] for e in starts])
+        found, _, _, good = fit_axes_given_radius(padded[..., :2], padded[..., 2], mask, centers, tilts, radius)
+        axes.append(found)
+        ok &= good
+    return {b.tree_id: np.stack([axes[0][t], axes[1][t]]) for t, b in enumerate(both) if ok[t]}
+
+
+def given_radius_doubling(pass_clouds, ground, boxes, truth_xy, config, fits, radius_by_tree, thickness_m=JOINT_SLICE_M):
+    """Stem doubling as the issue defines it, each pass's axis fitted on that pass alone with the stem's radius
+    given (the map DBH's; ``given_radius_pass_axes``): per true tree with a map box, a map radius and an ``ok`` fit
+    on both passes, the distance (m) between its first-pass and last-pass breast-height axes. Returns the distances
+    and the truth index of each."""
+    axes = given_radius_pass_axes(pass_clouds, ground, boxes, config, fits, radius_by_tree, thickness_m) if boxes and fits else None
+    return _per_true_tree(boxes, truth_xy, [None if axes is None else [axes]],
+                          lambda i: float(np.linalg.norm(axes[i][0] - axes[i][1])))
+
+
+def breast_band_passes(detection_clouds, stamps, poses, ground, config, T_base_lidar):
+    """The first-pass and last-pass clouds (``pass_clouds_of``) of every scan's points, not thinned, within the joint
+    slice's half height plus ``JOINT_BAND_MARGIN_M`` of breast height over the map's ``ground`` (m)."""
+    band = (ground, config.dbh.breast_height_m, JOINT_SLICE_M / 2.0 + JOINT_BAND_MARGIN_M)
+    return pass_clouds_of(detection_clouds, stamps, poses, None, T_base_lidar, band=band)
+
+
+def given_radius_doubling_of(detection_clouds, stamps, poses, ground, boxes, truth_xy, config, T_base_lidar, radii):
+    """``given_radius_doubling`` of a map placed by ``poses`` (its ``ground``, ``boxes`` and DBH ``radii``) from the
+    scans' detection clouds, the passes' library fits included: (distances (m), truth index of each)."""
+    passes = pass_clouds_of(detection_clouds, stamps, poses, config.slam.map_voxel, T_base_lidar)
+    fits = pass_fits(passes, ground, boxes, config) if boxes else None
+    full = breast_band_passes(detection_clouds, stamps, poses, ground, config, T_base_lidar) if fits else None
+    return given_radius_doubling(full, ground, boxes, truth_xy, config, fits, radii)
 
 
 def pose_doubling(pass_clouds, truth_pass_clouds, ground, boxes, truth_xy, config):
@@ -586,21 +682,32 @@ def paired_pass_clouds(detection_clouds, stamps, poses, truth_poses, voxel, T_ba
 def scored_map(points, config, sim, truth_poses, landmarks=(), ground=None, boxes=None, viewpoints=None, weights=None):
     """The map DBH of ``points`` (``slam.trees.trees_on_map``, as the pipeline's ``finish``) scored against the
     simulation's truth (``dbh.evaluate.evaluate_dbh``, trees passed within ``map_max_range`` of ``truth_poses``)."""
-    from dbh.evaluate import evaluate_dbh
-    from slam.trees import trees_on_map
+    return scored_map_and_radii(points, config, sim, truth_poses, landmarks, ground, boxes, viewpoints, weights)[0]
 
-    trees, _ = trees_on_map(points, config, landmarks=list(landmarks), ground=ground, boxes=boxes, viewpoints=viewpoints,
-                            weights=weights)
+
+def scored_map_and_radii(points, config, sim, truth_poses, landmarks=(), ground=None, boxes=None, viewpoints=None,
+                         weights=None):
+    """``scored_map``'s evaluation and ``{box tree_id: radius (m)}`` of the map DBH's ``ok`` fits (keyed by the box,
+    not by the landmark id a tree takes: the fits come in the boxes' order)."""
+    from dbh.evaluate import evaluate_dbh
+    from slam.trees import map_trees, trees_on_map
+
+    if ground is None or boxes is None:
+        ground, boxes = map_trees(points, config)
+    trees, estimates = trees_on_map(points, config, landmarks=list(landmarks), ground=ground, boxes=boxes,
+                                    viewpoints=viewpoints, weights=weights)
+    radii = {b.tree_id: e.dbh_m / 2.0 for b, e in zip(boxes, estimates) if e.status == "ok"}
     return evaluate_dbh(np.array([[t.x, t.y] for t in trees]).reshape(-1, 2), np.array([t.dbh_m for t in trees]),
                         [t.status for t in trees], np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees]),
                         np.array([t.dbh_m for t in sim.forest.trees]), trajectory_xyz=truth_poses[:, :3, 3],
-                        max_distance_m=config.slam.map_max_range)
+                        max_distance_m=config.slam.map_max_range), radii
 
 
-def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None):
+def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None, ground_boxes=None):
     """A variant's map as the pipeline rebuilds it, in the truth frame: the true poses, the APE (evo, SE(3)), the
     poses moved by its alignment, the pipeline's clouds placed by those (points, viewpoints, hit weights or None)
-    and the map's ground and trunk boxes (``slam.trees.map_trees``)."""
+    and the map's ground and trunk boxes (``slam.trees.map_trees``; or ``ground_boxes``, another map's, as
+    ``Pipeline.finish`` keeps the first map's for the map of the stem-aligned poses)."""
     from slam.evaluation import trajectory_errors
     from slam.trees import map_trees
 
@@ -609,7 +716,7 @@ def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None):
     aligned = np.einsum("ij,njk->nik", ape["alignment"], poses)
     points, views, *weights = placed_clouds(pipeline._clouds, dict(zip(np.asarray(stamps).tolist(), aligned)),
                                             pipeline.extrinsics.T_base_lidar, cloud_hits)
-    ground, boxes = map_trees(points, config)
+    ground, boxes = map_trees(points, config) if ground_boxes is None else ground_boxes
     return truth_poses, ape, aligned, points, views, weights[0] if weights else None, ground, boxes
 
 
@@ -623,14 +730,15 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     def scored(viewpoints, weights=weights):
         return scored_map(points, config, sim, truth_poses, landmarks, ground, boxes, viewpoints, weights)
 
-    evaluation = scored(None)
+    evaluation, radii = scored_map_and_radii(points, config, sim, truth_poses, landmarks, ground, boxes, None, weights)
     passes = pass_clouds_of(detection_clouds, stamps, aligned, config.slam.map_voxel, T_base_lidar)
     fits = pass_fits(passes, ground, boxes, config) if boxes else None
     doubling, doubled = fitted_doubling(passes, ground, boxes, truth_xy, config, fits=fits)
-    # the same axes refitted on both passes' points together, one radius per stem, from every scan's points
-    band = (ground, config.dbh.breast_height_m, JOINT_SLICE_M / 2.0 + JOINT_BAND_MARGIN_M)
-    joint, joint_trees = joint_doubling(pass_clouds_of(detection_clouds, stamps, aligned, None, T_base_lidar, band=band),
-                                        ground, boxes, truth_xy, config, fits=fits)
+    # every scan's points in the breast-height band: the axes refitted on both passes together (one radius per
+    # stem), and each pass alone with the map DBH's radius
+    full = breast_band_passes(detection_clouds, stamps, aligned, ground, config, T_base_lidar)
+    joint, joint_trees = joint_doubling(full, ground, boxes, truth_xy, config, fits=fits)
+    given, given_trees = given_radius_doubling(full, ground, boxes, truth_xy, config, fits, radii)
     # the doubling the poses make: the same scans' points under these poses and under the true ones
     pose_passes, truth_passes = paired_pass_clouds(detection_clouds, stamps, aligned, truth_poses, config.slam.map_voxel,
                                                    T_base_lidar)
@@ -645,7 +753,7 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     if use_viewpoints:  # the same map's DBH with each point's lidar position given to the fits
         with_views = scored(views).summary()
         row.update({f"viewpoints_{k}": with_views[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
-    for key, values in (("doubling", doubling), ("doubling_joint", joint), ("doubling_poses", by_poses),
+    for key, values in (("doubling", doubling), ("doubling_given_radius", given), ("doubling_joint", joint), ("doubling_poses", by_poses),
                         ("doubling_shift", by_shift), ("doubling_detector", detector)):
         row[f"{key}_n"] = int(len(values))
         row[f"{key}_median_cm"] = round(100 * float(np.median(values)), 2) if len(values) else None
@@ -655,7 +763,8 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
     row["per_tree"] = {int(t): {"error_cm": round(100 * float(e), 3), "offset_cm": round(100 * float(o), 2),
                                 "min_distance_m": round(float(d), 2)}
                        for t, e, o, d in zip(pairs["truth_index"], pairs["error_m"], pairs["offset_m"], pairs["min_distance_m"])}
-    for key, trees, values in (("doubling_cm", doubled, doubling), ("doubling_joint_cm", joint_trees, joint),
+    for key, trees, values in (("doubling_cm", doubled, doubling), ("doubling_given_radius_cm", given_trees, given),
+                               ("doubling_joint_cm", joint_trees, joint),
                                ("doubling_poses_cm", by_poses_trees, by_poses),
                                ("doubling_shift_cm", by_shift_trees, by_shift)):
         for t, d in zip(trees.tolist(), values.tolist()):
@@ -738,6 +847,7 @@ def main() -> None:
             json.dump(rows, fh, indent=1)
     print()
     header = ["site", "variant", "ape_rmse_m", "rmse_cm", "bias_cm", "fail_rate_percent", "doubling_median_cm", "doubling_p95_cm",
+              "doubling_given_radius_median_cm", "doubling_given_radius_p95_cm",
               "doubling_joint_median_cm", "doubling_joint_p95_cm",
               "doubling_poses_median_cm", "doubling_poses_p95_cm", "doubling_shift_median_cm", "doubling_shift_p95_cm",
               "doubling_detector_median_cm", "doubling_detector_p95_cm", "loop_closures", "landmarks"]

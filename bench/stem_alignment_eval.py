@@ -2,7 +2,8 @@
 
 Replays a ``bench/graph_eval.py`` recording (``--cache``) through the back end (``--graph`` overrides), refines its
 poses with ``align_on_stems`` (each ``--align`` JSON, keyword arguments), and scores the map DBH of each against the
-truth-pose map's on the trees both score (``graph_dbh_excess``'s rule): RMSE, ratio, APE.
+truth-pose map's on the trees both score (``graph_dbh_excess``'s rule): RMSE, ratio, APE; with ``--doubling`` each
+map's stem doubling (``graph_eval.given_radius_doubling``), with ``--icp`` the front end's map as well.
 
     .venv/bin/python bench/stem_alignment_eval.py --site young --cache /tmp/s9/w20/SITE.pkl \
         --slam '{"odom_slip_window": 20}' --dbh '{"tape_correction": true}' --align '{}' '{"knot_s": 0.5}' --json A.json
@@ -30,20 +31,21 @@ def common_errors(errors: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
 def pool(paths: list[str]) -> None:
     """Per file and pooled over the files: each variant's RMSE and ratio to the truth-pose map on common trees."""
     pooled: dict[str, list] = {}
-    print("| file | variant | trees | RMSE / truth-pose map (cm) | ratio | APE (cm) | bias (cm) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| file | variant | trees | RMSE / truth-pose map (cm) | ratio | APE (cm) | bias (cm) | doubling median / p95 (cm) |")
+    print("|---|---|---|---|---|---|---|---|")
     for path in paths:
         data = json.load(open(path))
         truth = data["rows"][0]["errors"]
-        for row in data["rows"][1:]:
+        for row in data["rows"]:
             e, t = common_errors(row["errors"], truth)
             pooled.setdefault(row["variant"], []).append((e, t))
             print(f"| {path} | {row['variant']} | {len(e)} | {np.sqrt(np.mean(e**2)):.3f} / {np.sqrt(np.mean(t**2)):.3f} | "
-                  f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | {row['ape_rmse_cm']} | {row['bias_cm']} |")
+                  f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | {row['ape_rmse_cm']} | {row['bias_cm']} | "
+                  f"{row.get('doubling_given_radius_median_cm', '')} / {row.get('doubling_given_radius_p95_cm', '')} |")
     for variant, parts in pooled.items():
         e, t = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         print(f"| pooled ({len(parts)} files) | {variant} | {len(e)} | {np.sqrt(np.mean(e**2)):.3f} / {np.sqrt(np.mean(t**2)):.3f} | "
-              f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | | |")
+              f"{np.sqrt(np.mean(e**2) / np.mean(t**2)):.3f} | | | |")
 
 
 def main() -> None:
@@ -59,6 +61,11 @@ def main() -> None:
     parser.add_argument("--graph", default="", help="JSON of slam.graph overrides for the replay")
     parser.add_argument("--align", nargs="*", default=["{}"], help="JSON keyword arguments of align_on_stems, one per variant")
     parser.add_argument("--from-truth", action="store_true", help="also refine the true poses (the method's own bias)")
+    parser.add_argument("--doubling", action="store_true", help="also the stem doubling of each map (first pass against "
+                        "last, each pass's axes fitted alone with the map DBH's radius: doubling_given_radius_*)")
+    parser.add_argument("--same-boxes", action="store_true", help="score each aligned map in the ground and trunk boxes of "
+                        "the map it was aligned from, not its own (measured 25 Dec: young pooled ratio 0.97 -> 1.04)")
+    parser.add_argument("--icp", action="store_true", help="also score the map of the front end's poses (icp, the paper)")
     parser.add_argument("--json", default="")
     args = parser.parse_args()
     if args.pool:
@@ -95,22 +102,40 @@ def main() -> None:
         stats = {"align_s": round(time.perf_counter() - started, 1), **result.stats}
         return np.stack([result.poses_by_stamp[float(s)] for s in stamps]), stats
 
-    def score(name, pose_array, extra=None):
-        truth, ape, _, points, _, weights, ground, boxes = graph_eval.map_in_truth_frame(stamps, pose_array, sim, pipeline,
-                                                                                         config, hits)
-        evaluation = graph_eval.scored_map(points, config, sim, truth, (), ground, boxes, None, weights)
+    detection_clouds = {float(m.stamp): m.detection_cloud_base for k, m in events if k == "frame"}
+    truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
+
+    maps = {}
+
+    def score(name, pose_array, extra=None, boxes_of=None):
+        """One map's row; ``boxes_of``: the name of the map whose ground and trunk boxes it keeps (``--same-boxes``),
+        else its own (as ``Pipeline.finish`` detects the trunks again on the map of the stem-aligned poses)."""
+        truth, ape, aligned, points, _, weights, ground, boxes = graph_eval.map_in_truth_frame(
+            stamps, pose_array, sim, pipeline, config, hits, maps.get(boxes_of) if args.same_boxes else None)
+        maps[name] = ground, boxes
+        evaluation, radii = graph_eval.scored_map_and_radii(points, config, sim, truth, (), ground, boxes, None, weights)
         errors = {int(t): 100 * float(e) for t, e in zip(evaluation.pairs["truth_index"], evaluation.pairs["error_m"])}
         summary = evaluation.summary()
+        doubling = {}
+        if args.doubling:  # the issue's stem doubling, each pass alone with the map DBH's radius
+            values, _ = graph_eval.given_radius_doubling_of(detection_clouds, stamps, aligned, ground, boxes, truth_xy,
+                                                            config, pipeline.extrinsics.T_base_lidar, radii)
+            doubling = {"doubling_given_radius_n": len(values),
+                        "doubling_given_radius_median_cm": round(100 * float(np.median(values)), 2) if len(values) else None,
+                        "doubling_given_radius_p95_cm": round(100 * float(np.percentile(values, 95)), 2) if len(values) else None}
         return {"variant": name, "ape_rmse_cm": round(100 * ape["ape_rmse"], 3), **{k: summary[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")},
-                **(extra or {}), "errors": errors}
+                **doubling, **(extra or {}), "errors": errors}
 
     print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s", flush=True)
     rows = [score("truth poses", truth_poses), score("graph", poses)]
+    if args.icp:  # the front end's poses as they are, the paper's mapper
+        front = {float(m.stamp): m.T_world_base for k, m in events if k == "frame"}
+        rows.append(score("icp (paper)", np.stack([front[float(s)] for s in stamps])))
     for spec in args.align:
         kwargs = json.loads(spec)
-        rows.append(score(f"aligned {spec}", *refined(poses, kwargs)))
+        rows.append(score(f"aligned {spec}", *refined(poses, kwargs), boxes_of="graph"))
         if args.from_truth:
-            rows.append(score(f"truth aligned {spec}", *refined(truth_poses, kwargs)))
+            rows.append(score(f"truth aligned {spec}", *refined(truth_poses, kwargs), boxes_of="truth poses"))
     truth = rows[0]["errors"]
     for row in rows:
         e, t = common_errors(row["errors"], truth)

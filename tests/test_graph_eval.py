@@ -164,6 +164,64 @@ def test_joint_doubling_holds_one_sided_arcs_where_the_independent_fits_do_not(g
     assert np.percentile(error, 90) < 0.01
     assert np.median(error) < np.median(np.abs(independent - shift_m)) / 3.0
 
+@pytest.mark.parametrize("shift_m", [0.0, 0.03])
+def test_given_radius_doubling_holds_one_sided_arcs_where_the_free_radius_fits_do_not(graph_eval, shift_m):
+    """The joint test's passes (20 stems, 120 degree arcs about 57 degrees apart, 15 mm noise), the last pass moved 0
+    or 3 cm, each pass's axes fitted alone with each stem's radius given 2 mm too large (a map DBH's error): the
+    doubling is found within 4 mm median (2 mm shifted; the radius' error moves a one-sided arc's centre along its
+    view) and 6 mm for 90 % of the trees, at most a third of the free-radius fits' median error on the same passes
+    (17 / 5 mm), on the trees both score. (A radius 1 cm off gives a median 11.5 mm error unshifted.)"""
+    from dbh.ground import build_dtm
+    from treeslam.config import load_config
+
+    config = load_config()
+    passes, trees, truth_xy, boxes = _two_passes(arc_deg=120.0, noise_m=0.015, views=(0.0, 1.0))
+    offset = shift_m * np.array([1.0, 0.5, 0.0]) / np.hypot(1.0, 0.5)
+    placed = graph_eval.pass_clouds_of({0.0: passes[0], 1.0: passes[1]}, np.array([0.0, 1.0]), np.stack([np.eye(4)] * 2),
+                                       None, np.eye(4), pass_fraction=0.5, shift_last=offset)
+    ground = build_dtm(np.concatenate([placed[0][0], placed[1][0]]), config.dbh.ground)
+    fits = graph_eval.pass_fits(placed, ground, boxes, config)
+    radii = {t.tree_id: t.dbh_m / 2.0 + 0.002 for t in trees}
+    free, free_trees = graph_eval.fitted_doubling(placed, ground, boxes, truth_xy, config, fits=fits)
+    given, which = graph_eval.given_radius_doubling(placed, ground, boxes, truth_xy, config, fits, radii)
+    assert len(given) >= 0.75 * len(trees) and len(set(which.tolist())) == len(which)
+    error = np.abs(given - shift_m)
+    assert np.median(error) < (0.002 if shift_m else 0.004)
+    assert np.percentile(error, 90) < 0.006
+    common = np.isin(free_trees, which)
+    assert np.median(error) < np.median(np.abs(free[common] - shift_m)) / 3.0
+    # a tree without a radius is not scored: the measure needs the map's DBH
+    fewer, _ = graph_eval.given_radius_doubling(placed, ground, boxes, truth_xy, config, fits,
+                                                {k: r for k, r in radii.items() if k != trees[0].tree_id})
+    assert len(fewer) == len(given) - int(0 in which.tolist())
+
+
+def test_map_radii_are_keyed_by_box_where_the_trees_take_landmark_ids(graph_eval):
+    """The map DBH's radii that ``given_radius_doubling`` takes are keyed by the box (what the pass fits use), also
+    when the map's trees take their landmarks' ids (graph mode): each within 1 cm of its stem's true radius."""
+    from types import SimpleNamespace
+
+    from dbh.ground import build_dtm
+    from slam.types import TreeRecord
+    from treeslam.config import load_config
+
+    config = load_config()
+    passes, trees, truth_xy, boxes = _two_passes()
+    points = np.concatenate(passes)
+    ground = build_dtm(points, config.dbh.ground)
+    landmarks = [TreeRecord(1000 + t.tree_id, float(x), float(y), 0.0, t.dbh_m, 0.01, "ok")
+                 for t, (x, y) in zip(trees, truth_xy)]
+    sim = SimpleNamespace(forest=SimpleNamespace(trees=[SimpleNamespace(x_bh=x, y_bh=y, dbh_m=t.dbh_m)
+                                                        for t, (x, y) in zip(trees, truth_xy)]))
+    truth_poses = np.tile(np.eye(4), (2, 1, 1))
+    truth_poses[:, :2, 3] = [[12.0, 12.0], [12.5, 12.0]]
+    evaluation, radii = graph_eval.scored_map_and_radii(points, config, sim, truth_poses, landmarks, ground, boxes)
+    assert set(radii) <= {b.tree_id for b in boxes} and len(radii) >= 0.9 * len(boxes)
+    true_radius = {t.tree_id: t.dbh_m / 2.0 for t in trees}
+    assert max(abs(r - true_radius[k]) for k, r in radii.items()) < 0.01
+    assert evaluation.summary()["recall"] >= 0.9
+
+
 def test_a_cache_of_the_other_trajectory_is_refused(graph_eval, tmp_path):
     """``--trajectory exhaustive`` with a cache recorded on the loop (or the reverse) must not replay the wrong run."""
     import pickle
