@@ -28,7 +28,7 @@ slam:
     robust_kernel: cauchy
     robust_width: 2.0
     keyframe:
-      distance_m: 1.0
+      distance_m: 0.5
       angle_deg: 15.0
       max_interval_s: 5.0
     imu:

@@ -150,7 +150,8 @@ def test_a_wrong_imu_extrinsic_sign_disables_the_imu_not_the_map(short_loop):
 
 
 def test_non_keyframe_poses_follow_their_keyframe(short_loop):
-    backend, _ = _run(short_loop)
+    # keyframes every 1 m: the synthetic frames are 0.5 m apart, so at the default 0.5 m every frame is a keyframe
+    backend, _ = _run(short_loop, keyframe=dict(distance_m=1.0))
     stamps, poses = backend.trajectory()
     kf_stamps, kf_poses = backend.keyframes()
     index = np.searchsorted(stamps, kf_stamps)

@@ -69,10 +69,11 @@ def test_the_back_end_in_its_own_process_gives_the_same_results_bit_for_bit(both
 
 def test_per_scan_poses_lag_the_graph_by_millimetres_and_every_tree_change_is_reported(both_ways):
     """A scan's pose comes from the last correction the child reported, a few frames old: on this drive it stays
-    within 2 cm of the in-process back end's; the tree changes reported per scan name the same trees."""
+    within 3 cm of the in-process back end's, 1 cm median (measured with keyframes every 0.5 m: 5.2 mm median, 2.2 cm
+    at most; the graph corrects its poses at every keyframe); the tree changes reported per scan name the same trees."""
     (remote_results, _, remote), (local_results, _, _) = both_ways
     gap = [np.linalg.norm(a.T_world_base[:3, 3] - b.T_world_base[:3, 3]) for a, b in zip(remote_results, local_results)]
-    assert len(gap) == len(local_results) and max(gap) < 0.02, max(gap)
+    assert len(gap) == len(local_results) and np.median(gap) < 0.01 and max(gap) < 0.03, np.percentile(gap, [50, 100])
     reported = {t.tree_id for r in remote_results for t in r.trees_changed}
     reported_locally = {t.tree_id for r in local_results for t in r.trees_changed}
     # the changes of the last frames in flight when the drive ended come with no further scan

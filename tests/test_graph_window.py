@@ -14,6 +14,10 @@ from slam.graph.synthetic import LIDAR_ONLY, loop_scenario, position_errors, run
 
 
 def _run(scenario, **kwargs) -> GraphBackend:
+    """The scenario through a back end with keyframes every 1 m unless told otherwise: the synthetic frames are 0.5 m
+    apart, and with a keyframe at every frame (the 0.5 m default) the window's estimate keeps the marginalised poses
+    within 0.21 m of full smoothing, short of the 0.3 m the final batch's test needs to see."""
+    kwargs.setdefault("keyframe", dict(distance_m=1.0))
     backend = GraphBackend(GraphConfig(**kwargs), trunk_detector=scenario.detector())
     run_scenario(backend, scenario)
     return backend

@@ -16,8 +16,10 @@ from treeslam.config_base import StrictModel
 class KeyframeConfig(StrictModel):
     """When a frame becomes a keyframe (a graph state)."""
 
-    distance_m: float = Field(1.0, gt=0)
-    """Travelled distance since the last keyframe that makes a new one, metres."""
+    distance_m: float = Field(0.5, gt=0)
+    """Travelled distance since the last keyframe that makes a new one, metres. 0.5 m since session 15: against 1 m,
+    APE 0.39-0.47 -> 0.34-0.43 cm on the four young seeds and 0.45 -> 0.36 cm on mature (mixed 0.43 -> 0.47), at
+    the same real-time rate (``docs/slam-graph.md``, "Keyframes every 0.5 m")."""
     angle_deg: float = Field(15.0, gt=0, le=180)
     """Rotation since the last keyframe that makes a new one, degrees."""
     max_interval_s: float = Field(5.0, gt=0)
