@@ -201,6 +201,9 @@ def test_a_scan_waits_for_the_imu_that_covers_its_sweep(live):
     style, core, pub, keys, poses = live
     for j in range(6):  # 400.00 .. 400.05
         _put(pub, keys["imu"], imu_cdr(400.0 + 0.01 * j))
+    # Zenoh keeps no order across keys: the first IMU must be in before the scan, or the worker (no IMU seen yet,
+    # so no inertial stream live) maps the scan without waiting, as it should (a loaded CI host did this once)
+    assert _wait(lambda: core.status()["received"]["imu"] == 6), core.status()
     _put(pub, keys["lidar"], cloud_cdr(400.0, 0.0))  # its sweep ends at 400.099
     time.sleep(0.1)  # the rest of the sweep's IMU arrives late, as over a real network
     for j in range(6, 11):  # 400.06 .. 400.10
