@@ -23,7 +23,7 @@ thinned to the map voxel). Each pass sees a stem from its own side, so that meas
 holds each fit's one-sided bias too (its floor with the true poses is 1.1-1.8 cm): on a one-sided arc a free
 radius trades off against the centre's range. ``doubling_given_radius_*`` is the issue's measure with each pass's
 axes fitted on that pass alone with the stem's radius given, the map DBH's (``given_radius_doubling``: every scan's
-points, not thinned, a 1 m slice, Tukey-weighted; floor with the true poses 0.31-0.50 cm). ``doubling_joint_*`` is the
+points, not thinned, a 1 m slice, Tukey-weighted; floor with the true poses 0.26-0.50 cm). ``doubling_joint_*`` is the
 issue's measure made precise: the same trees' two axes refitted on both passes' points together, every scan's points
 (not thinned), a 1 m slice, each pass its own axis and ONE radius per stem (``fit_joint_axes``), so that an arc's
 centre no longer trades off against a radius of its own. ``doubling_poses_*`` isolates what the poses
@@ -706,8 +706,8 @@ def scored_map_and_radii(points, config, sim, truth_poses, landmarks=(), ground=
 def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None, ground_boxes=None):
     """A variant's map as the pipeline rebuilds it, in the truth frame: the true poses, the APE (evo, SE(3)), the
     poses moved by its alignment, the pipeline's clouds placed by those (points, viewpoints, hit weights or None)
-    and the map's ground and trunk boxes (``slam.trees.map_trees``; or ``ground_boxes``, another map's, as
-    ``Pipeline.finish`` keeps the first map's for the map of the stem-aligned poses)."""
+    and the map's ground and trunk boxes (``slam.trees.map_trees``; or ``ground_boxes``, another map's:
+    ``stem_alignment_eval.py --same-boxes``)."""
     from slam.evaluation import trajectory_errors
     from slam.trees import map_trees
 
@@ -718,6 +718,14 @@ def map_in_truth_frame(stamps, poses, sim, pipeline, config, cloud_hits=None, gr
                                             pipeline.extrinsics.T_base_lidar, cloud_hits)
     ground, boxes = map_trees(points, config) if ground_boxes is None else ground_boxes
     return truth_poses, ape, aligned, points, views, weights[0] if weights else None, ground, boxes
+
+
+def doubling_summary(key: str, values) -> dict:
+    """``{key}_n``, ``{key}_median_cm`` and ``{key}_p95_cm`` of one doubling measure's distances (m); None when empty."""
+    values = np.asarray(values, float)
+    return {f"{key}_n": int(len(values)),
+            f"{key}_median_cm": round(100 * float(np.median(values)), 2) if len(values) else None,
+            f"{key}_p95_cm": round(100 * float(np.percentile(values, 95)), 2) if len(values) else None}
 
 
 def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, detection_clouds, use_viewpoints=False,
@@ -755,9 +763,7 @@ def evaluate_variant(name, stamps, poses, landmarks, sim, pipeline, config, dete
         row.update({f"viewpoints_{k}": with_views[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")})
     for key, values in (("doubling", doubling), ("doubling_given_radius", given), ("doubling_joint", joint), ("doubling_poses", by_poses),
                         ("doubling_shift", by_shift), ("doubling_detector", detector)):
-        row[f"{key}_n"] = int(len(values))
-        row[f"{key}_median_cm"] = round(100 * float(np.median(values)), 2) if len(values) else None
-        row[f"{key}_p95_cm"] = round(100 * float(np.percentile(values, 95)), 2) if len(values) else None
+        row.update(doubling_summary(key, values))
     # per tree (truth index): DBH error and offset (cm), the doublings (cm), for the diagnosis of where errors come from
     pairs = evaluation.pairs
     row["per_tree"] = {int(t): {"error_cm": round(100 * float(e), 3), "offset_cm": round(100 * float(o), 2),

@@ -120,9 +120,7 @@ def main() -> None:
         if args.doubling:  # the stem doubling, each pass alone with the map DBH's radius
             values, _ = graph_eval.given_radius_doubling_of(detection_clouds, stamps, aligned, ground, boxes, truth_xy,
                                                             config, pipeline.extrinsics.T_base_lidar, radii)
-            doubling = {"doubling_given_radius_n": len(values),
-                        "doubling_given_radius_median_cm": round(100 * float(np.median(values)), 2) if len(values) else None,
-                        "doubling_given_radius_p95_cm": round(100 * float(np.percentile(values, 95)), 2) if len(values) else None}
+            doubling = graph_eval.doubling_summary("doubling_given_radius", values)
         return {"variant": name, "ape_rmse_cm": round(100 * ape["ape_rmse"], 3), **{k: summary[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")},
                 **doubling, **(extra or {}), "errors": errors}
 
