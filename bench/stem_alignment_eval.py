@@ -102,7 +102,8 @@ def main() -> None:
         stats = {"align_s": round(time.perf_counter() - started, 1), **result.stats}
         return np.stack([result.poses_by_stamp[float(s)] for s in stamps]), stats
 
-    detection_clouds = {float(m.stamp): m.detection_cloud_base for k, m in events if k == "frame"}
+    frames = [m for k, m in events if k == "frame"]
+    detection_clouds = {float(f.stamp): f.detection_cloud_base for f in frames}
     truth_xy = np.array([[t.x_bh, t.y_bh] for t in sim.forest.trees])
 
     maps = {}
@@ -112,7 +113,8 @@ def main() -> None:
         else its own (as ``Pipeline.finish`` detects the trunks again on the map of the stem-aligned poses)."""
         truth, ape, aligned, points, _, weights, ground, boxes = graph_eval.map_in_truth_frame(
             stamps, pose_array, sim, pipeline, config, hits, maps.get(boxes_of) if args.same_boxes else None)
-        maps[name] = ground, boxes
+        if args.same_boxes:
+            maps[name] = ground, boxes
         evaluation, radii = graph_eval.scored_map_and_radii(points, config, sim, truth, (), ground, boxes, None, weights)
         errors = {int(t): 100 * float(e) for t, e in zip(evaluation.pairs["truth_index"], evaluation.pairs["error_m"])}
         summary = evaluation.summary()
@@ -127,7 +129,7 @@ def main() -> None:
     print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s", flush=True)
     rows = [score("truth poses", truth_poses), score("graph", poses)]
     if args.icp:  # the front end's poses as they are, the paper's mapper
-        front = {float(m.stamp): m.T_world_base for k, m in events if k == "frame"}
+        front = {float(f.stamp): f.T_world_base for f in frames}
         rows.append(score("icp (paper)", np.stack([front[float(s)] for s in stamps])))
     for spec in args.align:
         kwargs = json.loads(spec)
