@@ -143,6 +143,7 @@ slam:
     trunk_range_bias_sigma_m: 0.02
     icp_min_sigma_m: 0.01
     icp_min_sigma_rad: 0.002
+    icp_min_sigma_tilt_rad: 0.00025
     fallback_sigma_m: 1.0
     stem_alignment: true
     own_process: true

@@ -50,10 +50,13 @@ def test_wheel_noise_is_tight_forward_loose_sideways_and_grows_with_distance_slo
 
 
 def test_icp_information_is_scaled_and_floored():
-    config = GraphConfig()
+    """A registration's information becomes a covariance floored per axis: roll and pitch (the ground holds them) by
+    ``icp_min_sigma_tilt_rad``, yaw by ``icp_min_sigma_rad``, translation by ``icp_min_sigma_m``."""
+    config = GraphConfig.model_validate({"icp_min_sigma_tilt_rad": 3e-4, "icp_min_sigma_rad": 2e-3, "icp_min_sigma_m": 0.01})
+    floor = np.array([3e-4, 3e-4, 2e-3, 0.01, 0.01, 0.01])  # rad x3 (roll, pitch, yaw), m x3
     huge = NoiseModels(config).icp_between(np.eye(6) * 1e12)
-    np.testing.assert_allclose(_sigmas(huge), np.r_[np.full(3, config.icp_min_sigma_rad), np.full(3, config.icp_min_sigma_m)], rtol=1e-3)
+    np.testing.assert_allclose(_sigmas(huge), floor, rtol=1e-3)
     weak = _sigmas(NoiseModels(config).icp_between(np.eye(6) * 100.0))
-    np.testing.assert_allclose(weak, np.sqrt(1 / (100.0 * config.icp_information_scale) + np.r_[np.full(3, config.icp_min_sigma_rad), np.full(3, config.icp_min_sigma_m)] ** 2))
+    np.testing.assert_allclose(weak, np.sqrt(1 / (100.0 * config.icp_information_scale) + floor**2))
     degenerate = np.diag([1e6, 1e6, 1e6, 1e6, 1e6, 0.0])  # a corridor: no information along z
     assert _sigmas(NoiseModels(config).icp_between(degenerate))[5] > 100.0

@@ -58,11 +58,16 @@ def _fused_pitch_error(config: GraphConfig) -> tuple[float, float]:
 def test_the_gyro_weight_passes_the_fused_share_of_the_front_ends_relative_pitch():
     """Measured: 5e-4 rad/s/sqrt(Hz) passes 6.2 % of the front end's pitch error on (fusion predicts 6.3 %), the default
     2e-3 50.5 % (51.3 %): a wrong covariance (a unit or an axis mixed up) would miss the prediction by far more than 5 %."""
-    tight = GraphConfig.model_validate({"imu": {"gyro_noise_density": 5e-4}})
+    icp_tilt = {"icp_min_sigma_tilt_rad": 2e-3}  # the ICP factor's pitch floor these shares were measured with
+    tight = GraphConfig.model_validate({"imu": {"gyro_noise_density": 5e-4}, **icp_tilt})
     error, predicted = _fused_pitch_error(tight)
     assert abs(error - predicted) < 0.05 * predicted
     assert 0.0 < error < 0.1 * PITCH_ERROR
-    error_default, predicted_default = _fused_pitch_error(GraphConfig())
+    error_gyro_default, predicted_gyro_default = _fused_pitch_error(GraphConfig.model_validate(icp_tilt))
     assert GraphConfig().imu.gyro_noise_density == 2e-3
+    assert abs(error_gyro_default - predicted_gyro_default) < 0.05 * predicted_gyro_default
+    assert error_gyro_default > 0.4 * PITCH_ERROR
+    # the shipped ICP tilt floor (0.25 mrad) trusts the front end's pitch: fusion still predicts the share
+    error_default, predicted_default = _fused_pitch_error(GraphConfig())
     assert abs(error_default - predicted_default) < 0.05 * predicted_default
-    assert error_default > 0.4 * PITCH_ERROR
+    assert error_default > error_gyro_default

@@ -237,7 +237,13 @@ class GraphConfig(StrictModel):
     icp_min_sigma_m: float = Field(0.01, gt=0)
     """Floor on the ICP translation sigma per keyframe step, metres."""
     icp_min_sigma_rad: float = Field(0.002, gt=0)
-    """Floor on the ICP rotation sigma per keyframe step, radians."""
+    """Floor on the ICP heading (yaw) sigma per keyframe step, radians: a front end's heading drifts, and landmarks
+    and loop closures correct it only if the ICP factors leave it room."""
+    icp_min_sigma_tilt_rad: float = Field(0.00025, gt=0)
+    """Floor on the ICP roll and pitch sigma per keyframe step, radians. Scan-to-map ICP holds the tilt on the ground
+    it sees everywhere; a looser floor lets the IMU's accelerometer bias tilt the graph, and the tilt integrates into
+    height, the more so with more keyframe steps per metre (whole maple loop with 0.5 m keyframes: APE 1.96 cm at
+    2 mrad, 0.87 cm at 0.25 mrad, nearly all of it height; ``docs/slam-graph.md``, "The ICP factors' tilt floor")."""
     fallback_sigma_m: float = Field(1.0, gt=0)
     """Sigma of the weak link used when no sensor constrains a keyframe step, metres (and radians)."""
     stem_alignment: bool = True

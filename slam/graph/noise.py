@@ -66,14 +66,16 @@ class NoiseModels:
 
         ICP Hessians are overconfident: the information is scaled by
         ``icp_information_scale`` and the floor covariance
-        ``diag(icp_min_sigma_rad^2 x3, icp_min_sigma_m^2 x3)`` is added.
+        ``diag(icp_min_sigma_tilt_rad^2 x2, icp_min_sigma_rad^2, icp_min_sigma_m^2 x3)`` (roll, pitch, yaw, then
+        translation, in the keyframe's base frame) is added.
         A degenerate direction (a corridor) keeps a tiny information.
         """
         info = np.asarray(information, float)
         info = 0.5 * (info + info.T) * self.config.icp_information_scale
         vals, vecs = np.linalg.eigh(info)
         covariance = (vecs / np.clip(vals, 1e-6, None)) @ vecs.T
-        floor = np.r_[np.full(3, self.config.icp_min_sigma_rad), np.full(3, self.config.icp_min_sigma_m)] ** 2
+        c = self.config
+        floor = np.r_[c.icp_min_sigma_tilt_rad, c.icp_min_sigma_tilt_rad, c.icp_min_sigma_rad, np.full(3, c.icp_min_sigma_m)] ** 2
         return gtsam.noiseModel.Gaussian.Covariance(covariance + np.diag(floor))
 
     def icp_drift(self, distance_m: float, T_front: np.ndarray) -> gtsam.noiseModel.Base:
