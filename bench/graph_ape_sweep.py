@@ -41,6 +41,7 @@ def axis_errors_cm(stamps: np.ndarray, poses: np.ndarray, truth: np.ndarray) -> 
 
 
 def rounded(row: dict) -> dict:
+    """A row with its floats to 3 decimals, for printing."""
     return {key: round(value, 3) if isinstance(value, float) else value for key, value in row.items()}
 
 

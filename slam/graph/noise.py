@@ -70,11 +70,11 @@ class NoiseModels:
         translation, in the keyframe's base frame) is added.
         A degenerate direction (a corridor) keeps a tiny information.
         """
+        c = self.config
         info = np.asarray(information, float)
-        info = 0.5 * (info + info.T) * self.config.icp_information_scale
+        info = 0.5 * (info + info.T) * c.icp_information_scale
         vals, vecs = np.linalg.eigh(info)
         covariance = (vecs / np.clip(vals, 1e-6, None)) @ vecs.T
-        c = self.config
         floor = np.r_[c.icp_min_sigma_tilt_rad, c.icp_min_sigma_tilt_rad, c.icp_min_sigma_rad, np.full(3, c.icp_min_sigma_m)] ** 2
         return gtsam.noiseModel.Gaussian.Covariance(covariance + np.diag(floor))
 
