@@ -3,7 +3,9 @@
 Replays a ``bench/graph_eval.py`` recording (``--cache``) through the back end (``--graph`` overrides), refines its
 poses with ``align_on_stems`` (each ``--align`` JSON, keyword arguments), and scores the map DBH of each against the
 truth-pose map's on the trees both score (``graph_dbh_excess``'s rule): RMSE, ratio, APE; with ``--doubling`` each
-map's stem doubling (``graph_eval.given_radius_doubling``), with ``--icp`` the front end's map as well.
+map's stem doubling (``graph_eval.given_radius_doubling``, and the fit-free ``shift_doubling`` the poses alone make),
+with ``--icp`` the front end's map as well, and each map's doubling against the front end's tree by tree (the median
+difference with a bootstrap 95 % interval: ``paired_difference``).
 
     .venv/bin/python bench/stem_alignment_eval.py --site young --cache /tmp/s9/w20/SITE.pkl \
         --slam '{"odom_slip_window": 20}' --dbh '{"tape_correction": true}' --align '{}' '{"knot_s": 0.5}' --json A.json
@@ -26,6 +28,19 @@ def common_errors(errors: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
     """The errors (cm) of one map and of the truth-pose map on the trees both score (``common_trees``)."""
     common = common_trees(errors, truth)
     return np.array([errors[k] for k in common]), np.array([truth[k] for k in common])
+
+
+def paired_difference(values: dict, reference: dict, seed: int = 0, draws: int = 2000) -> dict | None:
+    """The median of ``values[t] - reference[t]`` over the trees both hold (cm), with a bootstrap 95 % interval over
+    the trees: whether one map's doubling is above another's by more than the measure's scatter. None without trees."""
+    common = sorted(set(values) & set(reference))
+    if not common:
+        return None
+    diff = np.array([values[t] - reference[t] for t in common], float)
+    rng = np.random.default_rng(seed)
+    medians = np.median(diff[rng.integers(0, len(diff), (draws, len(diff)))], axis=1)
+    low, high = np.percentile(medians, [2.5, 97.5])
+    return {"n": len(common), "median_cm": round(float(np.median(diff)), 3), "ci95_cm": [round(float(low), 3), round(float(high), 3)]}
 
 
 def pool(paths: list[str]) -> None:
@@ -120,9 +135,18 @@ def main() -> None:
         summary = evaluation.summary()
         doubling = {}
         if args.doubling:  # the issue's stem doubling, each pass alone with the map DBH's radius
-            values, _ = graph_eval.given_radius_doubling_of(detection_clouds, stamps, aligned, ground, boxes, truth_xy,
-                                                            config, pipeline.extrinsics.T_base_lidar, radii)
-            doubling = graph_eval.doubling_summary("doubling_given_radius", values)
+            T_base_lidar = pipeline.extrinsics.T_base_lidar
+            values, trees = graph_eval.given_radius_doubling_of(detection_clouds, stamps, aligned, ground, boxes, truth_xy,
+                                                                config, T_base_lidar, radii)
+            # the doubling the poses alone make: the same points' shift from their true places, first pass - last
+            placed, true_placed = graph_eval.paired_pass_clouds(detection_clouds, stamps, aligned, truth, config.slam.map_voxel,
+                                                                T_base_lidar)
+            shift, shift_trees = graph_eval.shift_doubling(placed, true_placed, ground, boxes, truth_xy, config)
+            doubling = {**graph_eval.doubling_summary("doubling_given_radius", values),
+                        **graph_eval.doubling_summary("doubling_shift", shift),
+                        "doubling_per_tree_cm": {key: {int(t): round(100 * float(d), 3) for t, d in zip(which, found)}
+                                                 for key, which, found in (("given_radius", trees, values),
+                                                                           ("shift", shift_trees, shift))}}
         return {"variant": name, "ape_rmse_cm": round(100 * ape["ape_rmse"], 3), **{k: summary[k] for k in ("rmse_cm", "bias_cm", "fail_rate_percent", "recall")},
                 **doubling, **(extra or {}), "errors": errors}
 
@@ -137,13 +161,17 @@ def main() -> None:
         if args.from_truth:
             rows.append(score(f"truth aligned {spec}", *refined(truth_poses, kwargs), boxes_of="truth poses"))
     truth = rows[0]["errors"]
+    icp = next((row for row in rows if row["variant"] == "icp (paper)" and "doubling_per_tree_cm" in row), None)
     for row in rows:
+        if icp is not None and row is not icp:  # JSON keys are strings once reloaded; here both are ints
+            row["doubling_minus_icp_cm"] = {key: paired_difference(row["doubling_per_tree_cm"][key], icp["doubling_per_tree_cm"][key])
+                                            for key in ("given_radius", "shift")}
         e, t = common_errors(row["errors"], truth)
         row["common_trees"] = len(e)
         row["common_rmse_cm"] = round(float(np.sqrt(np.mean(e**2))), 4)
         row["common_truth_rmse_cm"] = round(float(np.sqrt(np.mean(t**2))), 4)
         row["ratio"] = round(row["common_rmse_cm"] / row["common_truth_rmse_cm"], 3)
-        print(json.dumps({k: v for k, v in row.items() if k != "errors"}), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k not in ("errors", "doubling_per_tree_cm")}), flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"site": args.site, "seed": args.seed, "rows": rows}, fh, indent=1)
