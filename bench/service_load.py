@@ -15,6 +15,7 @@ feeder) used during the drive is printed, with the child's CPU per scan (what
     nice -n 10 .venv/bin/python bench/service_load.py              # 50 clients x 20 q/s, 10 s drive
     nice -n 10 .venv/bin/python bench/service_load.py --clients 10 --duration 5
     nice -n 10 .venv/bin/python bench/service_load.py --clients 0     # ingest alone
+    nice -n 10 .venv/bin/python bench/service_load.py --graph '{"keyframe": {"distance_m": 1.0}}'  # a peer config
 """
 
 from __future__ import annotations
@@ -164,6 +165,8 @@ def main() -> int:
     parser.add_argument("--site", default="young")
     parser.add_argument("--mode", choices=["graph", "icp"], default=None, help="slam.mode of the service (default: the config's)")
     parser.add_argument("--ring", type=int, default=None, help="service.queues.lidar_ring (default: the config's)")
+    parser.add_argument("--graph", default="", help='JSON of slam.graph overrides for the service, e.g. an older '
+                        'configuration measured beside the default: \'{"keyframe": {"distance_m": 1.0}}\'')
     parser.add_argument("--peer-seconds", type=float, default=3.0, help="seconds of the bare-queryable peer run")
     args = parser.parse_args()
     if not (0 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
@@ -198,7 +201,9 @@ def main() -> int:
             f"  session: {{mode: peer, listen: ['tcp/127.0.0.1:{port}'], multicast_scouting: false}}\n"
             f"  state: {{dir: '{tmp / 'state'}'}}\n"
             + (f"  queues: {{lidar_ring: {args.ring}}}\n" if args.ring else "")
-            + (f"slam: {{mode: {args.mode}}}\n" if args.mode else "")
+            + ("slam:\n" if args.mode or args.graph else "")
+            + (f"  mode: {args.mode}\n" if args.mode else "")
+            + (f"  graph: {json.dumps(json.loads(args.graph))}\n" if args.graph else "")
         )
         service_log = open(tmp / "service.log", "wb")  # a file, not an unread pipe: a full pipe would block the service's logging
         service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO, stderr=service_log)
