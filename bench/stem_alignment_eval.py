@@ -77,7 +77,8 @@ def main() -> None:
     parser.add_argument("--align", nargs="*", default=["{}"], help="JSON keyword arguments of align_on_stems, one per variant")
     parser.add_argument("--from-truth", action="store_true", help="also refine the true poses (the method's own bias)")
     parser.add_argument("--doubling", action="store_true", help="also the stem doubling of each map (first pass against "
-                        "last, each pass's axes fitted alone with the map DBH's radius: doubling_given_radius_*)")
+                        "last, each pass's axes fitted alone with the map DBH's radius: doubling_given_radius_*; the poses' "
+                        "own, fit-free: doubling_shift_*; with --icp each against ICP alone's: doubling_minus_icp_cm)")
     parser.add_argument("--same-boxes", action="store_true", help="score each aligned map in the ground and trunk boxes of "
                         "the map it was aligned from, not its own (measured 25 Dec: young pooled ratio 0.97 -> 1.04)")
     parser.add_argument("--icp", action="store_true", help="also score the map of the front end's poses (icp, the paper)")
