@@ -153,18 +153,19 @@ def main() -> None:
 
     print(f"# {args.site} seed {args.seed}: {len(stamps)} poses, back end {seconds:.0f} s", flush=True)
     rows = [score("truth poses", truth_poses), score("graph", poses)]
+    icp = None  # the front end's row, the one the doublings are compared with tree by tree
     if args.icp:  # the front end's poses as they are, the paper's mapper
         front = {float(f.stamp): f.T_world_base for f in frames}
-        rows.append(score("icp (paper)", np.stack([front[float(s)] for s in stamps])))
+        icp = score("icp (paper)", np.stack([front[float(s)] for s in stamps]))
+        rows.append(icp)
     for spec in args.align:
         kwargs = json.loads(spec)
         rows.append(score(f"aligned {spec}", *refined(poses, kwargs), boxes_of="graph"))
         if args.from_truth:
             rows.append(score(f"truth aligned {spec}", *refined(truth_poses, kwargs), boxes_of="truth poses"))
     truth = rows[0]["errors"]
-    icp = next((row for row in rows if row["variant"] == "icp (paper)" and "doubling_per_tree_cm" in row), None)
     for row in rows:
-        if icp is not None and row is not icp:  # JSON keys are strings once reloaded; here both are ints
+        if args.doubling and icp is not None and row is not icp:  # JSON keys are strings once reloaded; here both are ints
             row["doubling_minus_icp_cm"] = {key: paired_difference(row["doubling_per_tree_cm"][key], icp["doubling_per_tree_cm"][key])
                                             for key in ("given_radius", "shift")}
         e, t = common_errors(row["errors"], truth)
