@@ -23,10 +23,12 @@ def run_service(config, stop: threading.Event, on_ready: Callable[[dict], None] 
     from service.core import ServiceCore
     from service.node import ZenohNode
     from service.replay import make_pipeline
+    from treeslam.blas import limit_blas_threads
 
     # Query callbacks run on Zenoh's threads: a 1 ms GIL switch interval (default 5 ms) bounds how
     # long one waits behind the worker's Python code. The serve process owns its interpreter.
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    limit_blas_threads()  # and no idle BLAS thread spinning on a core they need (treeslam.blas)
     pipeline = make_pipeline(config)
     core = ServiceCore(config, pipeline, state_dir=config.service.state.dir)
     try:

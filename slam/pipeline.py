@@ -27,6 +27,7 @@ from slam.localmap import LocalMap, VoxelMap, VoxelSet, cover_scan
 from slam.motion import MotionPrior
 from slam.registration import preprocess, register_scan
 from slam.types import ImuSample, OdomSample, Scan, TreeRecord
+from treeslam.blas import limit_blas_threads
 from treeslam.geometry import invert_se3, se3_from_quat, transform_points
 from treeslam.errors import TreeslamError
 from treeslam.progress import ProgressCallback
@@ -113,6 +114,7 @@ class Pipeline:
     def __init__(self, config, extrinsics: Extrinsics | None = None, anchor: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """``anchor`` (stamps (N,), poses (N,4,4)), e.g. a simulator's truth trajectory or a GNSS fix: the first
         scan is placed at the anchor's pose at its stamp, so the map is in the anchor's frame (else the odometry frame)."""
+        limit_blas_threads()  # idle BLAS threads spin on a core we need (treeslam.blas)
         self.config = config
         self.anchor = anchor
         self.extrinsics = extrinsics or Extrinsics.from_sensors(config.sensors)

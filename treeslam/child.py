@@ -17,6 +17,8 @@ import sys
 import threading
 from multiprocessing.connection import Connection
 
+from treeslam.blas import child_environment
+
 _CHILD_CODE = ("import sys, json, importlib; sys.path[:0] = json.loads(sys.argv[1]); "
                "module, name = sys.argv[2].split(':'); getattr(importlib.import_module(module), name)(int(sys.argv[3]), int(sys.argv[4]))")
 """What the child interpreter runs (``sys.argv``: the parent's ``sys.path``, ``module:function``, the socket fd, the parent pid)."""
@@ -32,6 +34,7 @@ def spawn_child(entry: str, send_buffer_bytes: int | None = None) -> tuple[subpr
         process = subprocess.Popen(
             [sys.executable, "-c", _CHILD_CODE, json.dumps(sys.path), entry, str(theirs.fileno()), str(os.getpid())],
             pass_fds=[theirs.fileno()],
+            env=child_environment(),  # one BLAS thread unless the user chose (treeslam.blas)
         )
     finally:
         theirs.close()  # only the child holds its end: it sees EOF when we close ours or die
