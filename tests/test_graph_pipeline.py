@@ -13,6 +13,7 @@ import pytest
 from dbh.evaluate import match_trees
 from sim.run import Simulation, make_config
 from slam.pipeline import Pipeline
+from treeslam.geometry import interpolate_poses
 
 
 @pytest.fixture(scope="module")
@@ -55,9 +56,24 @@ def _map_dbh_rmse_m(result, simulation) -> tuple[float, int]:
     return float(np.sqrt(np.mean(error**2))), len(index)
 
 
+def _plane_ape_m(stamps, poses, simulation) -> float:
+    """RMS distance (m) in the plane between ``poses`` and the true base poses at ``stamps`` (the map is anchored
+    on the truth frame, so no alignment)."""
+    truth_stamps, truth_poses = simulation.truth_trajectory()
+    truth = interpolate_poses(truth_stamps, truth_poses, np.asarray(stamps))
+    return float(np.sqrt(np.mean(np.sum((poses[:, :2, 3] - truth[:, :2, 3]) ** 2, axis=1))))
+
+
 def test_finish_refines_the_poses_on_the_map_stems(mature_drive):
     """``Pipeline.finish`` refines the graph's poses on the map's stems (``slam.graph.stem_alignment``): it runs,
-    moves the poses by millimetres, not centimetres, and the map DBH is no worse than without it."""
+    moves the poses by millimetres, not centimetres, brings them closer to the truth, and the map DBH is no worse
+    than without it.
+
+    The margins come from this drive measured under two OpenBLAS kernels (``OPENBLAS_CORETYPE=Haswell`` and
+    ``Sandybridge``, which round differently; 25 Dec): the alignment moved the plane APE from 10.35 to 9.81 mm and
+    from 8.68 to 7.77 mm, and the map DBH RMSE by -0.7 and +0.4 mm (+1.4 mm on another host), so 12 s of driving
+    cannot show its DBH gain and 2 mm is the noise bound. A broken alignment (its corrections inverted, tripled, or
+    5 mm of noise added) put the APE 0.9-1.9 mm above the graph's, which the 0.5 mm tolerance catches."""
     simulation, pipeline = mature_drive
     graph = pipeline.config.slam.graph
     original = pipeline.config
@@ -76,7 +92,11 @@ def test_finish_refines_the_poses_on_the_map_stems(mature_drive):
     rmse_plain, n_plain = _map_dbh_rmse_m(plain, simulation)
     rmse_refined, n_refined = _map_dbh_rmse_m(refined, simulation)
     assert n_refined >= n_plain - 1
-    assert rmse_refined < rmse_plain + 0.001, (rmse_plain, rmse_refined)
+    assert rmse_refined < rmse_plain + 0.002, (rmse_plain, rmse_refined)
+    ape_plain = _plane_ape_m(plain.stamps, plain.poses, simulation)
+    ape_refined = _plane_ape_m(refined.stamps, refined.map_poses, simulation)
+    assert ape_plain < 0.02  # the graph's poses themselves are centimetre-good on this drive
+    assert ape_refined < ape_plain + 0.0005, (ape_plain, ape_refined)
 
 
 def test_finish_without_hit_counts_skips_the_stem_alignment_and_says_why(mature_drive):
