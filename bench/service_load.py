@@ -16,6 +16,7 @@ feeder) used during the drive is printed, with the child's CPU per scan (what
     nice -n 10 .venv/bin/python bench/service_load.py --clients 10 --duration 5
     nice -n 10 .venv/bin/python bench/service_load.py --clients 0     # ingest alone
     nice -n 10 .venv/bin/python bench/service_load.py --graph '{"keyframe": {"distance_m": 1.0}}'  # a peer config
+    nice -n 10 .venv/bin/python bench/service_load.py --blas-threads 2   # OpenBLAS's own thread default, as before treeslam.blas
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from frontend_perf import process_cpu_s  # noqa: E402
+
+from treeslam.blas import environment_with_threads  # noqa: E402
 
 
 def _encode_drive(site: str, duration: float, topics) -> list[tuple[float, str, bytes]]:
@@ -167,6 +170,8 @@ def main() -> int:
     parser.add_argument("--ring", type=int, default=None, help="service.queues.lidar_ring (default: the config's)")
     parser.add_argument("--graph", default="", help='JSON of slam.graph overrides for the service, e.g. an older '
                         'configuration measured beside the default: \'{"keyframe": {"distance_m": 1.0}}\'')
+    parser.add_argument("--blas-threads", type=int, default=None, help="OPENBLAS_NUM_THREADS for the service and its "
+                        "children (default: unset, so treeslam's one thread; the core count is OpenBLAS's own default)")
     parser.add_argument("--peer-seconds", type=float, default=3.0, help="seconds of the bare-queryable peer run")
     args = parser.parse_args()
     if not (0 <= args.clients <= 200 and 0 < args.qps <= 100 and 0 < args.duration <= 120):
@@ -206,7 +211,8 @@ def main() -> int:
             + (f"  graph: {json.dumps(json.loads(args.graph))}\n" if args.graph else "")
         )
         service_log = open(tmp / "service.log", "wb")  # a file, not an unread pipe: a full pipe would block the service's logging
-        service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO, stderr=service_log)
+        service = subprocess.Popen([sys.executable, "-m", "treeslam.cli", "serve", "--config", str(config_path)], cwd=REPO,
+                                   stderr=service_log, env=environment_with_threads(args.blas_threads))
         try:
             feeder_session = open_session(loopback_session(connect=[port]))
             time.sleep(3.0)
@@ -269,7 +275,8 @@ def main() -> int:
     sent = int(args.clients * int(args.duration * args.qps))
     mode = args.mode or config.slam.mode
     ring = args.ring or config.service.queues.lidar_ring
-    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz; slam.mode {mode}; lidar ring {ring}")
+    print(f"\n{args.clients} clients x {args.qps:g} q/s for {args.duration:g} s; {len(trees)} trees served; drive: {n_scans} scans at 10 Hz; slam.mode {mode}; lidar ring {ring}; "
+          f"BLAS threads {args.blas_threads or 'treeslam default (1)'}")
     service_fig = _figures("treeslam service", lat, sent, errors, timeouts)
     peer_fig = _figures("bare zenoh queryable", peer_lat, int(args.clients * int(args.peer_seconds * args.qps)), peer_err, peer_to)
     if service_fig["median_ms"] and peer_fig["median_ms"] and peer_fig["p99_ms"]:
