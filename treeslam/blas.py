@@ -47,7 +47,8 @@ def environment_with_threads(threads: int | None, environ: Mapping[str, str] = o
 def limit_blas_threads() -> bool:
     """Limit every BLAS this process has loaded (numpy's, and scipy's, which this loads) to one thread, once.
 
-    Returns whether a limit is in force (False when the user chose the thread count)."""
+    Returns whether threadpoolctl holds the limit (False when the environment sets the count: the user's choice, or
+    the one thread that ``child_environment`` gave a child interpreter)."""
     global _limited
     if user_chose_threads():
         return False
