@@ -22,6 +22,9 @@ from scipy.sparse.linalg import spsolve
 #: Half-height of the band around breast height whose points are used, metres.
 BAND_HALF_M = 0.4
 #: A point is used when its range is within this of the range at which its ray meets its stem's circle, metres.
+#: 2.5 cm (``gate_m``) lowered the alignment's own error on the simulated runs, but it hurt a 12 s drive (unless a
+#: first round kept 4 cm) and raw points with 2 cm of range noise (``docs/slam-graph.md``, "The stem alignment's point
+#: gate"), so 4 cm stays.
 GATE_M = 0.04
 #: Only points whose ray meets the stem's surface within this angle of its normal, degrees: near grazing incidence
 #: the range at which a ray meets a circle moves fast with the circle, and the detector's edges are the least sure.
@@ -250,9 +253,10 @@ def gather_stem_points(clouds, poses_by_stamp: dict, stems: StemModel, hits=None
 
 
 def select_stem_points(points: StemPoints, stems: StemModel, max_range_error_m: float = GATE_M,
-                       max_points_per_stem: int = MAX_POINTS_PER_STEM, seed: int = 0, min_range_m: float = MIN_RANGE_M) -> StemPoints:
+                       max_points_per_stem: int = MAX_POINTS_PER_STEM, seed: int = 0, min_range_m: float = MIN_RANGE_M,
+                       max_incidence_deg: float = MAX_INCIDENCE_DEG) -> StemPoints:
     """The points of ``gather_stem_points`` that the fit uses, chosen by each ray's own geometry, not by where its
-    noisy return fell: the ray passes the (leaning) axis within r sin(``MAX_INCIDENCE_DEG``), and its range is within
+    noisy return fell: the ray passes the (leaning) axis within r sin(``max_incidence_deg``), and its range is within
     ``max_range_error_m`` of the range at which it meets the circle (a window symmetric about the true range, so the
     range noise is cut evenly on both sides), from at least ``min_range_m`` away; at most ``max_points_per_stem``
     per stem (a seeded random subset)."""
@@ -260,7 +264,7 @@ def select_stem_points(points: StemPoints, stems: StemModel, max_range_error_m: 
     centre = stems.center_xy[stem] + stems.lean[stem] * (points.z - stems.breast_z[stem])[:, None]
     range_error, across, radius = ray_range_error(points.xy, points.origins[:, 2:], centre, stems.radius[stem])
     near = np.linalg.norm(points.xy - points.origins[:, 2:], axis=1) >= min_range_m
-    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(MAX_INCIDENCE_DEG))) & (np.abs(range_error) < max_range_error_m) & near)
+    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(max_incidence_deg))) & (np.abs(range_error) < max_range_error_m) & near)
     rank = np.random.default_rng(seed).random(len(keep))
     order = keep[np.lexsort((rank, stem[keep]))]
     starts = np.searchsorted(stem[order], np.arange(len(stems)))
@@ -305,13 +309,15 @@ def levenberg_marquardt(residuals, jacobian, x0: np.ndarray, max_evaluations: in
 def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, lidar_in_base=(0.0, 0.0, 0.0), knot_s: float = 1.0,
                    knot_sigmas=(0.02, 0.02, 0.002), step_sigmas=(0.002, 0.002, 0.0005), radius_sigma_m: float = 0.003,
                    min_points: int = 50, max_points_per_stem: int = MAX_POINTS_PER_STEM,
-                   rounds: int = ROUNDS, max_evaluations: int = 30, min_range_m: float = MIN_RANGE_M) -> AlignmentResult:
+                   rounds: int = ROUNDS, max_evaluations: int = 30, min_range_m: float = MIN_RANGE_M,
+                   max_incidence_deg: float = MAX_INCIDENCE_DEG, gate_m: float = GATE_M) -> AlignmentResult:
     """Refine ``poses_by_stamp`` (stamp s -> world-from-base 4x4) so that the map's stem points fit one cylinder
     per stem. ``clouds`` and ``hits`` as ``gather_stem_points`` takes them, ``stems`` the first map DBH's
     (``stems_from_estimates``), ``lidar_in_base`` the lidar's position in the base frame (m). ``knot_sigmas``
     bound each knot's correction (x, y in m, yaw in rad), ``step_sigmas`` the change between neighbouring knots,
     ``radius_sigma_m`` a stem's radius around its first estimate. Stems with fewer than ``min_points`` points are
-    left out. Returns the poses unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
+    left out. ``max_incidence_deg`` and ``gate_m`` choose the points as ``select_stem_points`` says (its
+    ``max_range_error_m``). Returns the poses unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
     stamps_all = np.array(sorted(float(s) for s in poses_by_stamp))
     stats = {"applied": False, "stems": 0, "points": 0}
     if len(stems) == 0 or len(stamps_all) < 2:
@@ -324,7 +330,8 @@ def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, li
     active = np.ones(len(stems), bool)
     knots = np.zeros((n_knots, 3))
     for round_index in range(rounds):
-        chosen = select_stem_points(candidates, current, max_points_per_stem=max_points_per_stem, min_range_m=min_range_m)
+        chosen = select_stem_points(candidates, current, gate_m, max_points_per_stem=max_points_per_stem, min_range_m=min_range_m,
+                                    max_incidence_deg=max_incidence_deg)
         active &= np.bincount(chosen.stem, minlength=len(stems)) >= min_points
         if active.sum() < 3:
             return AlignmentResult(dict(poses_by_stamp), stems, stats)

@@ -119,3 +119,16 @@ def test_too_few_stems_leave_the_poses_as_they_are():
     result = align_on_stems(clouds, estimated, two)
     assert not result.stats["applied"]
     assert all(np.array_equal(result.poses_by_stamp[t], estimated[t]) for t in estimated)
+
+
+def test_the_point_gates_choose_fewer_points_and_still_reduce_the_error():
+    """``gate_m`` and ``max_incidence_deg`` (the benchmarks' variants) narrow the points the fit uses: on 2 cm of range
+    noise a 2.5 cm gate keeps fewer than 90 % of the 4 cm gate's points, a 20 degree cone fewer than 35 degrees', and
+    each still removes more than 30 % of the smooth pose error (the 2.5 cm gate cuts this noise unevenly)."""
+    truth, estimated, clouds, stems, _ = _scene(0.02)
+    before = _relative_error_mm(estimated, truth)
+    default = align_on_stems(clouds, estimated, stems, max_points_per_stem=10**6)
+    for narrower in ({"gate_m": 0.025}, {"max_incidence_deg": 20.0}):
+        result = align_on_stems(clouds, estimated, stems, max_points_per_stem=10**6, **narrower)
+        assert result.stats["applied"] and result.stats["points"] < 0.9 * default.stats["points"], (narrower, result.stats)
+        assert _relative_error_mm(result.poses_by_stamp, truth) < 0.7 * before, narrower  # 2.5 cm: 4.5 -> 2.7 mm
