@@ -252,19 +252,19 @@ def gather_stem_points(clouds, poses_by_stamp: dict, stems: StemModel, hits=None
     return StemPoints(*(np.concatenate(column) for column in zip(*parts)))
 
 
-def select_stem_points(points: StemPoints, stems: StemModel, max_range_error_m: float = GATE_M,
+def select_stem_points(points: StemPoints, stems: StemModel, gate_m: float = GATE_M,
                        max_points_per_stem: int = MAX_POINTS_PER_STEM, seed: int = 0, min_range_m: float = MIN_RANGE_M,
                        max_incidence_deg: float = MAX_INCIDENCE_DEG) -> StemPoints:
     """The points of ``gather_stem_points`` that the fit uses, chosen by each ray's own geometry, not by where its
     noisy return fell: the ray passes the (leaning) axis within r sin(``max_incidence_deg``), and its range is within
-    ``max_range_error_m`` of the range at which it meets the circle (a window symmetric about the true range, so the
+    ``gate_m`` of the range at which it meets the circle (a window symmetric about the true range, so the
     range noise is cut evenly on both sides), from at least ``min_range_m`` away; at most ``max_points_per_stem``
     per stem (a seeded random subset)."""
     stem = points.stem
     centre = stems.center_xy[stem] + stems.lean[stem] * (points.z - stems.breast_z[stem])[:, None]
     range_error, across, radius = ray_range_error(points.xy, points.origins[:, 2:], centre, stems.radius[stem])
     near = np.linalg.norm(points.xy - points.origins[:, 2:], axis=1) >= min_range_m
-    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(max_incidence_deg))) & (np.abs(range_error) < max_range_error_m) & near)
+    keep = np.flatnonzero((np.abs(across) < radius * np.sin(np.radians(max_incidence_deg))) & (np.abs(range_error) < gate_m) & near)
     rank = np.random.default_rng(seed).random(len(keep))
     order = keep[np.lexsort((rank, stem[keep]))]
     starts = np.searchsorted(stem[order], np.arange(len(stems)))
@@ -316,8 +316,7 @@ def align_on_stems(clouds, poses_by_stamp: dict, stems: StemModel, hits=None, li
     (``stems_from_estimates``), ``lidar_in_base`` the lidar's position in the base frame (m). ``knot_sigmas``
     bound each knot's correction (x, y in m, yaw in rad), ``step_sigmas`` the change between neighbouring knots,
     ``radius_sigma_m`` a stem's radius around its first estimate. Stems with fewer than ``min_points`` points are
-    left out. ``max_incidence_deg`` and ``gate_m`` choose the points as ``select_stem_points`` says (its
-    ``max_range_error_m``). Returns the poses unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
+    left out. ``max_incidence_deg`` and ``gate_m`` choose the points as ``select_stem_points`` says. Returns the poses unchanged (and ``stats['applied'] = False``) when there is too little to fit."""
     stamps_all = np.array(sorted(float(s) for s in poses_by_stamp))
     stats = {"applied": False, "stems": 0, "points": 0}
     if len(stems) == 0 or len(stamps_all) < 2:
